@@ -302,7 +302,7 @@ def test_bonn_sequence(tmp_path):
     seq_dir = _tum_folder(tmp_path, "rgbd_bonn_balloon", 640, 480, gt_lines=gt_lines)
     assert detect_format(seq_dir) == "bonn"
     with pytest.warns(UserWarning, match=r"1\.059\d x a rotation"):
-        seq = open_sequence(seq_dir)
+        seq = open_sequence(seq_dir, calibration="published")
     assert seq.format == "bonn" and seq.distortion == BONN_CALIBRATION.dist
     assert seq.calibration == BONN_CALIBRATION.without_distortion()
     raw_pose = read_tum_trajectory(seq_dir / "groundtruth.txt").c2w[1]
@@ -321,13 +321,13 @@ def test_bonn_sequence(tmp_path):
     # undistort=False keeps the raw frames and the distorted calibration
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        raw_seq = open_sequence(seq_dir, undistort=False)
+        raw_seq = open_sequence(seq_dir, undistort=False, calibration="published")
     assert np.array_equal(raw_seq[0].rgb, img) and raw_seq.calibration == BONN_CALIBRATION
 
 
 def test_wild_slam_mocap_detection_and_resize(tmp_path):
     seq_dir = _tum_folder(tmp_path, "ANYmal1", 1280, 720, n=1, depth=False)
-    seq = open_sequence(seq_dir, size=(640, 360))
+    seq = open_sequence(seq_dir, size=(640, 360), calibration="published")
     known = WILD_SLAM_MOCAP_CALIBRATIONS["anymal1"]
     assert seq.format == "wild_slam_mocap" and seq.distortion == known.dist
     assert seq.native_size == (1280, 720) and seq[0].rgb.shape == (360, 640, 3)
@@ -338,7 +338,9 @@ def test_wild_slam_mocap_detection_and_resize(tmp_path):
 
 def test_tum_known_calibration_from_name(tmp_path):
     seq_dir = _tum_folder(tmp_path, "rgbd_dataset_freiburg1_desk", 640, 480, n=1)
-    seq = open_sequence(seq_dir)
+    # without a calibration file the sequence is uncalibrated unless published values are asked for
+    assert open_sequence(seq_dir).calibration is None
+    seq = open_sequence(seq_dir, calibration="published")
     assert seq.native_calibration == TUM_CALIBRATIONS["freiburg1"] and seq.distortion is not None
     assert open_sequence(seq_dir, calibration=None).calibration is None
 
@@ -430,7 +432,7 @@ def test_gt_errors_and_size_mismatch(tmp_path):
         seq[0]
 
 
-def test_info_cli(tmp_path):
+def test_info_cli_subprocess(tmp_path):
     seq_dir = _tum_folder(tmp_path, "seq", 32, 24, n=3)
     r = _run_cli("info", seq_dir, "--json")
     assert r.returncode == 0, r.stderr
@@ -439,13 +441,26 @@ def test_info_cli(tmp_path):
     (tmp_path / "empty").mkdir()
     r = _run_cli("info", tmp_path / "empty")
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.count("\n") == 1 and "empty" in r.stderr
-    r = _run_cli("info", tmp_path / "missing_dir")
-    assert r.returncode == 2 and "missing_dir" in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1 and "empty: found no rgb.txt" in r.stderr
+
+
+def _one_line_error(capsys, argv) -> str:
+    """Run the io CLI in-process (same code path as the subprocess, without the start-up
+    cost): it must return 2 and print exactly one line on stderr."""
+    from rosejax.io.__main__ import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
+    return err
+
+
+def test_info_cli_bad_input(tmp_path, capsys):
+    seq_dir = _tum_folder(tmp_path, "seq", 32, 24, n=3)
+    assert "missing_dir: no such file" in _one_line_error(capsys, ["info", str(tmp_path / "missing_dir")])
     sorted((seq_dir / "rgb").iterdir())[2].write_bytes(b"garbage")
-    r = _run_cli("info", seq_dir, "--check")
-    assert r.returncode == 2 and "cannot decode RGB image" in r.stderr
-    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert "cannot decode RGB image" in _one_line_error(capsys, ["info", str(seq_dir), "--check"])
     (seq_dir / "groundtruth.txt").write_text("# gt\n100.0 0 0 0 0 0 1\n")
-    r = _run_cli("info", seq_dir)
-    assert r.returncode == 2 and "groundtruth.txt:2: expected 8 columns" in r.stderr
+    assert "groundtruth.txt:2: expected 8 columns" in _one_line_error(capsys, ["info", str(seq_dir)])
+    (seq_dir / "rgb.txt").unlink()
+    assert "rgb.txt: file not found" in _one_line_error(capsys, ["info", str(seq_dir), "--format", "tum"])

@@ -55,9 +55,10 @@ is above 127. ``Frame.gt_mask`` is None for frames without a mask file.
 Calibration (``calibration="auto"``)
 ------------------------------------
 ``calibration.txt`` or ``calibration.json`` in SEQ (format: :mod:`rosejax.io.calibration`);
-else the dataset's published calibration for Bonn, Wild-SLAM MoCap (per sequence) and TUM
-(freiburg1/2/3 recognised from the folder name or the rgb.txt header); else None - the SLAM
-estimates the intrinsics. ``calibration=None`` never uses any; a path or a
+else None - the SLAM estimates the intrinsics (a folder without a calibration file is an
+uncalibrated sequence, even when its name reveals the dataset). ``calibration="published"``
+falls back instead to the dataset's published calibration for Bonn, Wild-SLAM MoCap (per
+sequence) and TUM (freiburg1/2/3 recognised from the folder name or the rgb.txt header). ``calibration=None`` never uses any; a path or a
 :class:`Calibration` is used as given. A calibration's width/height must be the images' size.
 
 Undistortion and working resolution
@@ -81,7 +82,8 @@ Errors
 Missing rgb.txt (with ``format="tum"``), empty folders, malformed list lines, GT lines with a
 wrong column count or NaN values raise :class:`rosejax.errors.InputError` at ``open_sequence``
 naming the file and line. Unreadable or wrongly sized images raise InputError naming the file
-when that frame is loaded, so that the SLAM loop decides whether to skip it.
+when that frame is loaded, so that the SLAM loop decides whether to skip it (exception: without
+a calibration, ``open_sequence`` decodes the first image to learn the image size).
 """
 
 from __future__ import annotations
@@ -167,8 +169,8 @@ def associate_nearest(query: np.ndarray, ref: np.ndarray, max_diff: float) -> np
     return out
 
 
-def _read_list(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
-    """A TUM ``timestamp filename`` list -> ((N,) times, names, header comment lines)."""
+def _read_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    """A TUM ``timestamp filename`` list -> ((N,) times, N names)."""
     if not path.is_file():
         raise InputError(f"{path}: file not found (expected 'timestamp filename' lines)")
     times, names = [], []
@@ -186,8 +188,13 @@ def _read_list(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
         names.append(tok[1])
     if not times:
         raise InputError(f"{path}: expected 'timestamp filename' lines, found none")
-    header = [ln for ln in path.read_text().splitlines() if ln.lstrip().startswith("#")]
-    return np.asarray(times, np.float64), names, header
+    return np.asarray(times, np.float64), names
+
+
+def _list_header(path: Path) -> str:
+    """The ``#`` comment lines of a list file, joined (TUM's name the source bag there)."""
+    return " ".join(ln for ln in path.read_text(errors="replace").splitlines()
+                    if ln.lstrip().startswith("#"))
 
 
 def _check_increasing(path: Path, times: np.ndarray) -> None:
@@ -467,8 +474,7 @@ def detect_format(path: str | os.PathLike) -> str:
         raise InputError(f"{path}: expected a sequence folder or a video file "
                          f"({' '.join(sorted(VIDEO_EXTENSIONS))})")
     if (path / "rgb.txt").is_file():
-        header = " ".join(ln for ln in (path / "rgb.txt").read_text(errors="replace").splitlines()
-                          if ln.lstrip().startswith("#"))
+        header = _list_header(path / "rgb.txt")
         if datasets.is_bonn_name(path.name) or datasets.is_bonn_name(header):
             return "bonn"
         if datasets.wild_slam_mocap_calibration(path.name) is not None:
@@ -539,18 +545,17 @@ def open_sequence(path: str | os.PathLike, *, fps: float | None = None,
     file_scale: float | None = None
     header = ""
     if fmt in ("tum", "bonn", "wild_slam_mocap") and (path / "rgb.txt").is_file():
-        header = " ".join(ln for ln in (path / "rgb.txt").read_text(errors="replace").splitlines()
-                          if ln.lstrip().startswith("#"))
+        header = _list_header(path / "rgb.txt")
     if isinstance(calibration, Calibration):
         calib = calibration
     elif calibration is None:
         calib = None
-    elif isinstance(calibration, str) and calibration == "auto":
+    elif isinstance(calibration, str) and calibration in ("auto", "published"):
         cfile = _find_calibration_file(path) if path.is_dir() else None
         if cfile is not None:
             calib, file_scale = read_calibration_with_depth_scale(cfile)
             notes.append(f"calibration from {cfile.name}")
-        else:
+        elif calibration == "published":
             calib, what = _known_calibration(fmt, path, header)
             if calib is not None:
                 notes.append(f"calibration: {what}")
@@ -602,7 +607,7 @@ def _open_tum_layout(path: Path, fmt: str, fps: float | None, max_diff: float,
                      index_timestamps: bool | None, calib: Calibration | None):
     notes: list[str] = []
     rgb_txt = path / "rgb.txt"
-    times, names, _ = _read_list(rgb_txt)
+    times, names = _read_list(rgb_txt)
     _check_increasing(rgb_txt, times)
     as_index = looks_like_indices(times) if index_timestamps is None else index_timestamps
     rate = None
@@ -615,7 +620,7 @@ def _open_tum_layout(path: Path, fmt: str, fps: float | None, max_diff: float,
 
     depth_paths, depth_index = None, None
     if (path / "depth.txt").is_file():
-        dt, dnames, _ = _read_list(path / "depth.txt")
+        dt, dnames = _read_list(path / "depth.txt")
         depth_paths = [path / n for n in dnames]
         depth_index = associate_nearest(times, to_seconds(dt), max_diff)
 

@@ -65,7 +65,10 @@ def render_with_capacity(
     bins = bin_gaussians(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
     d = gaussians.features.shape[1]
     values = jnp.concatenate([gaussians.colors, proj.depths[:, None], gaussians.features], axis=1)
-    acc, t_final = composite(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
+    if gaussians.means.shape[0] == 0:  # nothing to composite (shapes are static, so is this test)
+        acc, t_final = jnp.zeros((h, w, values.shape[1]), jnp.float32), jnp.ones((h, w), jnp.float32)
+    else:
+        acc, t_final = composite(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
     color = acc[..., :3]
     if background is not None:
         color = color + t_final[..., None] * jnp.asarray(background, jnp.float32)

@@ -1,0 +1,184 @@
+"""Epipolar geometry: RANSAC fundamental matrices from flow, Sampson distances (paper Eq. 6).
+
+Two halves:
+
+* host side (numpy / OpenCV): :func:`sample_correspondences` picks a regular grid of confident
+  flow correspondences and :func:`estimate_fundamental` fits F to them with OpenCV's USAC
+  (MAGSAC++ by default) under a fixed RNG seed, so runs are reproducible;
+* JAX side (pure, jit-compatible, differentiable): :func:`sampson_distance` for point lists and
+  :func:`sampson_map` for a whole flow field. ``sampson_distance_reference`` is the slow,
+  obvious per-point loop the tests compare against.
+
+Convention: F maps points of image 1 to epipolar lines of image 2, ``x2^T F x1 = 0`` for
+homogeneous pixel coordinates ``x = (u, v, 1)`` (OpenCV's ``findFundamentalMat(pts1, pts2)``).
+
+Sampson distance (first-order geometric error, in squared pixels, the same quantity as
+``cv2.sampsonDistance``)::
+
+    d(x1, x2) = (x2^T F x1)^2 / ((F x1)_0^2 + (F x1)_1^2 + (F^T x2)_0^2 + (F^T x2)_1^2)
+
+A flow vector whose d >= e_th is inconsistent with the dominant (camera) motion: dynamic in the
+global mask of Eq. 6. ``sqrt(d)`` is the distance in pixels, for thresholds stated in pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from rosejax.errors import InputError
+
+#: grid step (px at 640 wide) between sampled correspondences: ~4800 points, plenty for RANSAC
+#: and cheap for the 1D focal search; scaled with the image width
+GRID_STEP_640: int = 8
+#: most correspondences handed to RANSAC (a random subset is taken beyond this, fixed seed)
+MAX_POINTS: int = 6000
+#: fewest correspondences for a meaningful fit (8-point minimum plus a margin for outliers)
+MIN_POINTS: int = 32
+#: RANSAC inlier threshold in pixels (point-to-epipolar-line); DIS MEDIUM is accurate to ~0.2 px
+#: on static texture, so 1 px keeps the static scene and rejects most moving pixels
+RANSAC_THRESHOLD_PX: float = 1.0
+RANSAC_CONFIDENCE: float = 0.999
+RANSAC_MAX_ITERS: int = 2000
+#: USAC variant (OpenCV 4.5+): MAGSAC++ scoring is least sensitive to the threshold
+DEFAULT_METHOD: int = cv2.USAC_MAGSAC
+#: fixed seed for cv2.setRNGSeed (and numpy subsampling): reproducible masks and focals
+RNG_SEED: int = 0
+#: guards the Sampson denominator against 0 (exactly degenerate F or points at the epipole)
+SAMPSON_EPS: float = 1e-12
+
+
+@dataclass(frozen=True)
+class FundamentalResult:
+    """RANSAC fit of F on N flow correspondences (pixel coordinates, image 0 -> image 1)."""
+
+    F: np.ndarray  # (3, 3) float64, x1^T F x0 = 0, unit Frobenius norm
+    pts0: np.ndarray  # (N, 2) float64 (u, v) in image 0
+    pts1: np.ndarray  # (N, 2) float64 (u, v) in image 1
+    inliers: np.ndarray  # (N,) bool RANSAC inliers
+    weights: np.ndarray  # (N,) float64 flow confidence of each correspondence
+
+    @property
+    def inlier_ratio(self) -> float:
+        return float(self.inliers.mean()) if self.inliers.size else 0.0
+
+
+# --- host side: correspondences and RANSAC ---------------------------------------------------
+
+
+def grid_step(width: int) -> int:
+    """Grid step for an image ``width`` pixels wide (GRID_STEP_640 at 640, at least 2)."""
+    return max(2, int(round(GRID_STEP_640 * width / 640.0)))
+
+
+def sample_correspondences(flow: np.ndarray, confidence: np.ndarray | None = None, *,
+                           step: int | None = None, min_confidence: float = 0.0,
+                           max_points: int = MAX_POINTS, seed: int = RNG_SEED,
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Grid-subsample flow correspondences.
+
+    flow (H, W, 2); confidence (H, W) in [0, 1] or None (all 1). Keeps grid pixels whose
+    confidence is > min_confidence (a grid keeps the points spread over the image, which
+    conditions F far better than the densest texture would). Returns pts0 (N, 2), pts1 (N, 2)
+    float64 and their confidences (N,).
+    """
+    h, w = flow.shape[:2]
+    step = grid_step(w) if step is None else int(step)
+    off = step // 2
+    v, u = np.mgrid[off:h:step, off:w:step]
+    v, u = v.ravel(), u.ravel()
+    conf = np.ones(v.shape) if confidence is None else np.asarray(confidence, np.float64)[v, u]
+    keep = conf > min_confidence
+    v, u, conf = v[keep], u[keep], conf[keep]
+    if v.size > max_points:
+        sel = np.sort(np.random.default_rng(seed).choice(v.size, max_points, replace=False))
+        v, u, conf = v[sel], u[sel], conf[sel]
+    pts0 = np.stack([u, v], axis=-1).astype(np.float64)
+    pts1 = pts0 + flow[v, u].astype(np.float64)
+    return pts0, pts1, conf
+
+
+def fit_fundamental(pts0: np.ndarray, pts1: np.ndarray, *, method: int = DEFAULT_METHOD,
+                    threshold: float = RANSAC_THRESHOLD_PX, confidence: float = RANSAC_CONFIDENCE,
+                    max_iters: int = RANSAC_MAX_ITERS, seed: int = RNG_SEED,
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust F from (N, 2) point pairs -> (F (3, 3) unit-norm, inliers (N,) bool).
+
+    Raises InputError when there are too few points or RANSAC finds no model (e.g. no motion).
+    """
+    if len(pts0) < MIN_POINTS:
+        raise InputError(f"correspondences: need at least {MIN_POINTS} for a fundamental matrix, "
+                         f"got {len(pts0)}")
+    # OpenCV's RANSAC draws from its global RNG: seed it so that F (and every mask derived from
+    # it) is reproducible run to run
+    cv2.setRNGSeed(seed)
+    F, mask = cv2.findFundamentalMat(pts0.astype(np.float64), pts1.astype(np.float64), method,
+                                     threshold, confidence, max_iters)
+    if F is None or F.shape != (3, 3):
+        raise InputError("fundamental matrix: RANSAC found no model (no camera motion, or too "
+                         "few consistent correspondences)")
+    F = F / np.linalg.norm(F)
+    return F, mask.ravel().astype(bool)
+
+
+def estimate_fundamental(flow: np.ndarray, confidence: np.ndarray | None = None, *,
+                         step: int | None = None, min_confidence: float = 0.0,
+                         max_points: int = MAX_POINTS, method: int = DEFAULT_METHOD,
+                         threshold: float = RANSAC_THRESHOLD_PX, seed: int = RNG_SEED,
+                         ) -> FundamentalResult:
+    """F of the dominant motion of a flow field: grid-sampled confident correspondences + USAC."""
+    pts0, pts1, w = sample_correspondences(flow, confidence, step=step,
+                                           min_confidence=min_confidence, max_points=max_points,
+                                           seed=seed)
+    F, inl = fit_fundamental(pts0, pts1, method=method, threshold=threshold, seed=seed)
+    return FundamentalResult(F, pts0, pts1, inl, w)
+
+
+# --- JAX side: Sampson distance --------------------------------------------------------------
+
+
+def _homogeneous(pts: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
+    return jnp.concatenate([pts, jnp.ones_like(pts[..., :1])], axis=-1)
+
+
+def sampson_distance(F: Float[Array, "3 3"], pts1: Float[Array, "... 2"],
+                     pts2: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    """Squared-pixel Sampson distance of correspondences pts1 -> pts2 to F (x2^T F x1 = 0).
+
+    Pure and jit-compatible; any leading batch shape. Scale-invariant in F.
+    """
+    x1 = _homogeneous(pts1)  # (..., 3)
+    x2 = _homogeneous(pts2)  # (..., 3)
+    fx1 = jnp.einsum("ij,...j->...i", F, x1)  # (..., 3) epipolar lines in image 2
+    ftx2 = jnp.einsum("ji,...j->...i", F, x2)  # (..., 3) epipolar lines in image 1
+    num = jnp.square(jnp.sum(x2 * fx1, axis=-1))
+    den = (jnp.square(fx1[..., 0]) + jnp.square(fx1[..., 1])
+           + jnp.square(ftx2[..., 0]) + jnp.square(ftx2[..., 1]))
+    return num / jnp.maximum(den, SAMPSON_EPS)
+
+
+def sampson_map(F: Float[Array, "3 3"], flow: Float[Array, "H W 2"]) -> Float[Array, "H W"]:
+    """Dense Sampson distance (px^2) of every flow vector: pixel p -> p + flow[p]."""
+    h, w = flow.shape[:2]
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=flow.dtype), jnp.arange(w, dtype=flow.dtype),
+                        indexing="ij")
+    grid = jnp.stack([u, v], axis=-1)  # (H, W, 2) pixel centres (u, v)
+    return sampson_distance(F, grid, grid + flow)
+
+
+def sampson_distance_reference(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarray:
+    """Slow, obvious numpy reference of :func:`sampson_distance` for (N, 2) point lists."""
+    F = np.asarray(F, np.float64)
+    out = np.empty(len(pts1))
+    for k, (p, q) in enumerate(zip(np.asarray(pts1, np.float64), np.asarray(pts2, np.float64))):
+        x1 = np.array([p[0], p[1], 1.0])
+        x2 = np.array([q[0], q[1], 1.0])
+        line2 = F @ x1  # epipolar line of x1 in image 2
+        line1 = F.T @ x2  # epipolar line of x2 in image 1
+        algebraic = x2 @ F @ x1
+        out[k] = algebraic ** 2 / (line2[0] ** 2 + line2[1] ** 2 + line1[0] ** 2 + line1[1] ** 2)
+    return out

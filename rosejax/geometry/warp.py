@@ -1,0 +1,123 @@
+"""Depth-based pixel warping between views (paper Eq. 5) and view overlap (used by Eq. 4).
+
+    p_i->j = pi(K_j (R_ji D(p_i) K_i^-1 p_i + t_ji))
+
+All functions are pure JAX (jit-compatible, differentiable in depth, intrinsics and pose).
+
+Conventions (DESIGN.md): OpenCV camera frame (x right, y down, z forward); the pixel at
+(row v, column u) has its centre at image coordinates (u, v); u = fx x / z + cx. ``T_ji`` is a
+(4, 4) rigid transform taking camera-i coordinates to camera-j coordinates
+(``T_ji = w2c_j @ c2w_i``). An image of size ``(width, height)`` covers
+``[-0.5, width - 0.5] x [-0.5, height - 0.5]``. Depth is the camera-frame z (not the ray length);
+depth <= 0 marks a pixel without depth.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+#: points at or behind this camera-frame depth (same unit as the depth map) do not project;
+#: the rasterizer's near plane (rosejax.constants.NEAR_PLANE)
+from rosejax.constants import NEAR_PLANE as MIN_DEPTH
+
+
+class WarpResult(NamedTuple):
+    """A depth map of view i warped into view j (all (H, W) at view i's resolution)."""
+
+    coords: Float[Array, "H W 2"]  # (u, v) target pixel coordinates in view j
+    depth: Float[Array, "H W"]  # camera-j depth of each pixel's 3D point
+    valid: Bool[Array, "H W"]  # depth_i > 0 and in front of camera j
+    in_image: Bool[Array, "H W"]  # valid and landing inside view j
+
+
+def pixel_grid(height: int, width: int, dtype=jnp.float32) -> Float[Array, "H W 2"]:
+    """Pixel-centre coordinates (u, v) of an image, (H, W, 2)."""
+    v, u = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype),
+                        indexing="ij")
+    return jnp.stack([u, v], axis=-1)
+
+
+def backproject(uv: Float[Array, "... 2"], depth: Float[Array, "..."],
+                K: Float[Array, "3 3"]) -> Float[Array, "... 3"]:
+    """Pixels (u, v) at camera-frame depth z -> camera-frame points D(p) K^-1 p."""
+    x = (uv[..., 0] - K[0, 2] - K[0, 1] * (uv[..., 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+    return jnp.stack([x * depth, y * depth, depth], axis=-1)
+
+
+def project(points: Float[Array, "... 3"], K: Float[Array, "3 3"]
+            ) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+    """Camera-frame points -> (pixel coordinates (u, v), depth z). z <= MIN_DEPTH projects
+    with z clamped (finite, differentiable); callers mask those points with their z."""
+    z = points[..., 2]
+    zs = jnp.maximum(z, MIN_DEPTH)
+    p = jnp.einsum("ij,...j->...i", K, points / zs[..., None])
+    return p[..., :2], z
+
+
+def transform(T: Float[Array, "4 4"], points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """Apply a rigid (4, 4) transform to (..., 3) points."""
+    return jnp.einsum("ij,...j->...i", T[:3, :3], points) + T[:3, 3]
+
+
+def transfer_pixels(uv_i: Float[Array, "... 2"], depth_i: Float[Array, "..."],
+                    K_i: Float[Array, "3 3"], K_j: Float[Array, "3 3"], T_ji: Float[Array, "4 4"]
+                    ) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+    """Eq. 5 for arbitrary pixels: (u, v) in view i with depth -> ((u, v) in view j, depth_j)."""
+    return project(transform(T_ji, backproject(uv_i, depth_i, K_i)), K_j)
+
+
+def inside_image(uv: Float[Array, "... 2"], size: tuple[int, int]) -> Bool[Array, "..."]:
+    """Whether (u, v) lies in an image of ``size = (width, height)`` (edges included)."""
+    w, h = size
+    return ((uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5)
+            & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
+
+
+def warp_depth(depth_i: Float[Array, "H W"], K_i: Float[Array, "3 3"], K_j: Float[Array, "3 3"],
+               T_ji: Float[Array, "4 4"], size_j: tuple[int, int]) -> WarpResult:
+    """Eq. 5 for a whole depth map of view i: where each pixel lands in view j.
+
+    size_j = (width, height) of view j, static (it only enters comparisons, but keep it a
+    Python tuple under jit: ``jax.jit(warp_depth, static_argnames="size_j")``).
+    """
+    h, w = depth_i.shape
+    uv_j, z_j = transfer_pixels(pixel_grid(h, w, depth_i.dtype), depth_i, K_i, K_j, T_ji)
+    valid = (depth_i > 0) & (z_j > MIN_DEPTH)
+    return WarpResult(uv_j, z_j, valid, valid & inside_image(uv_j, size_j))
+
+
+def overlap_ratio(depth_i: Float[Array, "H W"], K_i: Float[Array, "3 3"], K_j: Float[Array, "3 3"],
+                  T_ji: Float[Array, "4 4"], size_j: tuple[int, int]) -> Float[Array, ""]:
+    """O(I_i, I_j) of Eq. 4: fraction of view i's pixels with depth that land inside view j
+    (in front of camera j). 0 when view i has no depth at all."""
+    has_depth = depth_i > 0
+    warped = warp_depth(depth_i, K_i, K_j, T_ji, size_j)
+    n = jnp.sum(has_depth)
+    return jnp.where(n > 0, jnp.sum(warped.in_image) / jnp.maximum(n, 1), 0.0)
+
+
+def warp_depth_reference(depth_i: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, T_ji: np.ndarray,
+                         size_j: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slow, obvious per-pixel numpy reference of :func:`warp_depth`: (coords, depth, in_image)."""
+    h, w = depth_i.shape
+    K_i_inv = np.linalg.inv(np.asarray(K_i, np.float64))
+    R, t = np.asarray(T_ji, np.float64)[:3, :3], np.asarray(T_ji, np.float64)[:3, 3]
+    coords = np.zeros((h, w, 2))
+    depth = np.zeros((h, w))
+    inside = np.zeros((h, w), bool)
+    for v in range(h):
+        for u in range(w):
+            d = float(depth_i[v, u])
+            X_j = R @ (d * (K_i_inv @ np.array([u, v, 1.0]))) + t
+            z = X_j[2]
+            p = np.asarray(K_j, np.float64) @ (X_j / max(z, MIN_DEPTH))
+            coords[v, u] = p[:2]
+            depth[v, u] = z
+            inside[v, u] = (d > 0 and z > MIN_DEPTH and -0.5 <= p[0] <= size_j[0] - 0.5
+                            and -0.5 <= p[1] <= size_j[1] - 0.5)
+    return coords, depth, inside
