@@ -12,6 +12,10 @@ that starts inside a solid gets +inf (cameras never start inside furniture or pe
 ``surface(p)``: local hit point components -> (face (int8), a, b, n0, n1, n2): face index into
 the primitive's texture list, surface coordinates (a, b) in metres and the outward unit normal.
 
+``surface_point(face, a, b, cell)``: the inverse of ``surface``: surface coordinates of
+``face`` -> (local points (N, 3), outward normals (N, 3), valid (N,)); with ``cell_sizes`` it
+defines the regular surface sample cells of the static point cloud.
+
 ``sdf(p)``: signed distance (or a lower bound of it, for the elliptic capsule) -- the slow,
 obvious reference used by the tests (sphere tracing), independent of ``intersect``.
 
@@ -45,6 +49,10 @@ class Primitive:
 
     def params(self) -> dict:
         raise NotImplementedError
+
+    def cell_sizes(self, spacing: float) -> list[float]:
+        """Side of the surface sample cells per face (see CellGrid)."""
+        return [spacing] * self.n_faces
 
 
 class Box(Primitive):
@@ -95,26 +103,17 @@ class Box(Primitive):
         x, y, z = 2 * self.h
         return [(y, z), (y, z), (x, z), (x, z), (x, y), (x, y)]
 
-    def sample(self, spacing):
-        """surface samples: (points (M,3), normals (M,3), face (M,), a (M,), b (M,))"""
-        pts, nrm, face, aa, bb = [], [], [], [], []
-        h = self.h
-        for f, (ea, eb) in enumerate(self.face_extents()):
-            axis, sign = divmod(f, 2)
-            a, b = _grid(ea, eb, spacing)
-            others = [k for k in range(3) if k != axis]
-            p = np.zeros((a.size, 3))
-            p[:, axis] = h[axis] if sign else -h[axis]
-            p[:, others[0]] = a - h[others[0]]
-            p[:, others[1]] = b - h[others[1]]
-            n = np.zeros_like(p)
-            n[:, axis] = 1.0 if sign else -1.0
-            pts.append(p), nrm.append(n), face.append(np.full(a.size, f)), aa.append(a), bb.append(b)
-        return (np.concatenate(pts), np.concatenate(nrm), np.concatenate(face),
-                np.concatenate(aa), np.concatenate(bb))
-
-    def inside(self, p, margin=0.0):
-        return np.all(np.abs(p) < self.h - margin, axis=-1)
+    def surface_point(self, face, a, b, cell):
+        """Cell centres (a, b) of ``face`` -> (points (N, 3), normals (N, 3), valid (N,))."""
+        axis, sign = divmod(face, 2)
+        others = [k for k in range(3) if k != axis]
+        p = np.zeros((a.size, 3))
+        p[:, axis] = self.h[axis] if sign else -self.h[axis]
+        p[:, others[0]] = a - self.h[others[0]]
+        p[:, others[1]] = b - self.h[others[1]]
+        n = np.zeros_like(p)
+        n[:, axis] = 1.0 if sign else -1.0
+        return p, n, np.ones(a.size, bool)
 
     def sdf(self, p):
         q = np.abs(p) - self.h
@@ -139,9 +138,9 @@ class Room(Box):
         face, a, b, n0, n1, n2 = Box.surface(self, p)
         return face, a, b, -n0, -n1, -n2
 
-    def sample(self, spacing):
-        p, n, f, a, b = Box.sample(self, spacing)
-        return p, -n, f, a, b
+    def surface_point(self, face, a, b, cell):
+        p, n, ok = Box.surface_point(self, face, a, b, cell)
+        return p, -n, ok
 
     def sdf(self, p):
         return np.min(self.h - np.abs(p), axis=-1)
@@ -178,19 +177,11 @@ class Sphere(Primitive):
         pol = np.arccos(np.clip(p[2] / r, -1.0, 1.0))
         return (np.zeros(p[0].shape, np.int8), lon * r, pol * r, p[0] / r, p[1] / r, p[2] / r)
 
-    def sample(self, spacing):
-        n = max(16, int(4 * math.pi * self.r ** 2 / spacing ** 2 * 1.2))
-        i = np.arange(n) + 0.5
-        z = 1.0 - 2.0 * i / n
-        phi = i * math.pi * (3.0 - math.sqrt(5.0))
-        rho = np.sqrt(1.0 - z * z)
-        nrm = np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
-        p = nrm * self.r
-        f, a, b, *_ = self.surface([p[:, 0], p[:, 1], p[:, 2]])
-        return p, nrm, f.astype(np.int64), a, b
-
-    def inside(self, p, margin=0.0):
-        return np.linalg.norm(p, axis=-1) < self.r - margin
+    def surface_point(self, face, a, b, cell):
+        lon = a / self.r - math.pi
+        pol = b / self.r
+        n = np.stack([np.sin(pol) * np.cos(lon), np.sin(pol) * np.sin(lon), np.cos(pol)], axis=1)
+        return n * self.r, n, np.ones(a.size, bool)
 
     def sdf(self, p):
         return np.linalg.norm(p, axis=-1) - self.r
@@ -244,33 +235,28 @@ class Cylinder(Primitive):
         n2 = np.where(side, z, np.where(p[2] > 0, 1.0, -1.0).astype(z.dtype))
         return face, a, b, n0, n1, n2
 
-    def sample(self, spacing):
-        r, hz = self.r, self.hz
-        n_arc = max(8, int(math.ceil(2 * math.pi * r / spacing)))
-        arc, zz = _grid(2 * math.pi * r, 2 * hz, spacing, n_a=n_arc)
-        ang = arc / r - math.pi
-        side = np.stack([r * np.cos(ang), r * np.sin(ang), zz - hz], axis=1)
-        side_n = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
-        gx, gy = _grid(2 * r, 2 * r, spacing)
-        keep = (gx - r) ** 2 + (gy - r) ** 2 <= r * r
-        gx, gy = gx[keep] - r, gy[keep] - r
-        # a ring of rim points so that the cap edge is covered as densely as the side
-        rim_ang = (np.arange(n_arc) + 0.5) * 2 * math.pi / n_arc
-        rr = r - spacing / 2.0
-        gx = np.concatenate([gx, rr * np.cos(rim_ang)])
-        gy = np.concatenate([gy, rr * np.sin(rim_ang)])
-        top = np.stack([gx, gy, np.full(gx.size, hz)], axis=1)
-        bot = np.stack([gx, gy, np.full(gx.size, -hz)], axis=1)
-        pts = np.concatenate([side, top, bot])
-        nrm = np.concatenate([side_n, np.tile([0, 0, 1.0], (gx.size, 1)),
-                              np.tile([0, 0, -1.0], (gx.size, 1))])
-        f, a, b, *_ = self.surface([pts[:, 0], pts[:, 1], pts[:, 2]])
-        face = np.concatenate([np.zeros(len(side), np.int64), np.ones(gx.size, np.int64),
-                               np.full(gx.size, 2, np.int64)])
-        return pts, nrm, face, a, b
+    def cell_sizes(self, spacing):
+        return [spacing, spacing / 2.0, spacing / 2.0]  # finer caps: their cells are clipped
 
-    def inside(self, p, margin=0.0):
-        return (np.hypot(p[..., 0], p[..., 1]) < self.r - margin) & (np.abs(p[..., 2]) < self.hz - margin)
+    def surface_point(self, face, a, b, cell):
+        r, hz = self.r, self.hz
+        if face == 0:
+            ang = a / r - math.pi
+            n = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+            p = n * r
+            p[:, 2] = b - hz
+            return p, n, np.ones(a.size, bool)
+        x, y = a - r, b - r
+        ca, cb = cell
+        gap = np.hypot(np.maximum(np.abs(x) - ca / 2, 0.0), np.maximum(np.abs(y) - cb / 2, 0.0))
+        valid = gap < r  # the cell overlaps the disc
+        rho = np.hypot(x, y)
+        shrink = np.where(rho > r, r * (1 - 1e-6) / np.maximum(rho, 1e-12), 1.0)
+        zs = hz if face == 1 else -hz
+        p = np.stack([x * shrink, y * shrink, np.full(a.size, zs)], axis=1)
+        n = np.zeros_like(p)
+        n[:, 2] = 1.0 if face == 1 else -1.0
+        return p, n, valid
 
     def sdf(self, p):
         d = np.stack([np.hypot(p[..., 0], p[..., 1]) - self.r, np.abs(p[..., 2]) - self.hz], -1)
@@ -345,19 +331,6 @@ class Capsule(Primitive):
         zc = np.clip(q[..., 2], -self.hs, self.hs)
         dist = np.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2 + (q[..., 2] - zc) ** 2) - 1.0
         return dist * self.s.min()  # a lower bound of the true distance (safe for sphere tracing)
-
-    def inside(self, p, margin=0.0):
-        return self.sdf(p) < -margin
-
-
-def _grid(ext_a, ext_b, spacing, n_a=None):
-    """Cell-centred sample grid over [0, ext_a] x [0, ext_b] with at most ``spacing`` pitch."""
-    n_a = n_a or max(1, int(math.ceil(ext_a / spacing)))
-    n_b = max(1, int(math.ceil(ext_b / spacing)))
-    a = (np.arange(n_a) + 0.5) * (ext_a / n_a)
-    b = (np.arange(n_b) + 0.5) * (ext_b / n_b)
-    aa, bb = np.meshgrid(a, b)
-    return aa.ravel(), bb.ravel()
 
 
 # --- rigid transforms ---------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """The synthetic room, its movers, the camera path and the ray-casting renderer.
 
 World frame: metres, z up, floor at z = 0; the room spans x in [-2.5, 2.5], y in [-2, 2],
-z in [0, 2.6]. The camera stays near y = -1.35 at eye height and looks towards +y (into the room).
+z in [0, 2.6]. The camera stays near y = -1.5 at eye height and looks towards +y (into the room).
 
 Rendering of frame i (all numpy, float32):
 
@@ -80,6 +80,7 @@ class PosedPart:
     c: np.ndarray  # (3,) part centre in world
     tex: np.ndarray
     owner: int  # -1 static, else dynamic object index
+    cells: tuple | None = None  # static parts: (offset, n_a, inv_cell_a, inv_cell_b, n_b) per face
 
 
 def _tex_for(atlas: tx.TextureAtlas, rng, prim: Primitive, materials, wrap_kinds=("sphere", "capsule")):
@@ -106,20 +107,22 @@ def _room(atlas, seed) -> SceneObject:
     prim = Room(size)
     rng = rng_for(seed, "room")
     faces = prim.face_extents()
-    mats = ["plaster", "wallpaper", "wallpaper", "plaster", "tiles", "ceiling"]
+    mats = ["plaster", "wallpaper", "plaster", "bricks", "tiles", "ceiling"]
     ids = []
     for f, (ea, eb) in enumerate(faces):
         cols = int(math.ceil(ea / tx.TEXEL_M)) + 1
         rows = int(math.ceil(eb / tx.TEXEL_M)) + 1
         texel = (eb / rows, ea / cols)
         img = tx.MATERIALS[mats[f]](rng, (rows, cols), texel)
-        if f in (0, 3):  # pictures on the left and the far wall
-            for _ in range(2 if f == 0 else 3):
-                pw, ph = rng.uniform(0.35, 0.8), rng.uniform(0.3, 0.6)
+        if f in (0, 2, 3):  # pictures on the left, back and far walls, one per slot
+            n = 3 if f == 3 else 2
+            slot = (ea - 0.4) / n
+            for k in range(n):
+                pw, ph = rng.uniform(0.35, min(0.8, slot - 0.1)), rng.uniform(0.3, 0.6)
                 patch = tx.poster(rng, (int(ph / tx.TEXEL_M), int(pw / tx.TEXEL_M)),
                                   (tx.TEXEL_M, tx.TEXEL_M))
-                tx.paste(img, patch, rng.uniform(0.2, ea - pw - 0.2), rng.uniform(1.0, 2.3 - ph),
-                         texel)
+                tx.paste(img, patch, 0.2 + k * slot + rng.uniform(0.0, slot - pw),
+                         rng.uniform(1.0, 2.3 - ph), texel)
         ids.append(atlas.add(img, ea, eb, False))
     part = Part("room", prim, np.eye(4), np.array(ids, np.int64), ",".join(mats))
     pose = make_pose(np.eye(3), (ROOM_MIN + ROOM_MAX) / 2)[None]
@@ -141,16 +144,19 @@ def _static_object(atlas, seed, name, parts_spec, center, yaw) -> SceneObject:
 
 
 def _furniture(atlas, seed) -> list[SceneObject]:
-    wood_top = ("wood", {})
     objs = []
-    # table: top + 4 legs
-    tw, td, th = 1.3, 0.75, 0.75
+    # table: top (cloth on top, wood edges) + 4 legs + a book, a mug and a vase on it
+    tw, td, th = 1.2, 0.7, 0.75
     legs = [(f"leg{i}", Box((0.05, 0.05, th - 0.05)), (sx * (tw / 2 - 0.07), sy * (td / 2 - 0.07),
              (th - 0.05) / 2), 0.0, "painted")
             for i, (sx, sy) in enumerate([(-1, -1), (1, -1), (-1, 1), (1, 1)])]
     objs.append(_static_object(atlas, seed, "table",
-                               [("top", Box((tw, td, 0.05)), (0, 0, th - 0.025), 0.0, wood_top)] + legs,
-                               (0.35, 0.0, 0.0), 0.04))
+                               [("top", Box((tw, td, 0.05)), (0, 0, th - 0.025), 0.0,
+                                 ["wood"] * 5 + ["fabric"]),
+                                ("book", Box((0.26, 0.19, 0.05)), (-0.3, 0.08, th + 0.025), 0.4, "painted"),
+                                ("mug", Cylinder(0.045, 0.1), (0.22, -0.12, th + 0.05), 0.0, "painted"),
+                                ("vase", Cylinder(0.07, 0.26), (0.38, 0.15, th + 0.13), 0.0, "plaster")] + legs,
+                               (0.35, -0.05, 0.0), 0.04))
     # bookshelf against the far wall, books on its front (-y face)
     objs.append(_static_object(atlas, seed, "bookshelf",
                                [("body", Box((1.0, 0.4, 1.9)), (0, 0, 0.95), 0.0,
@@ -252,8 +258,8 @@ def _chair(atlas, seed, T) -> SceneObject:
     s, e = move_schedule(T)
     i = np.arange(T)
     alpha = _smoothstep((i - s) / float(e - s))
-    p0, p1 = np.array([-0.8, 1.0]), np.array([-0.1, 0.8])
-    yaw0, yaw1 = 0.25, -0.2
+    p0, p1 = np.array([-0.5, 1.2]), np.array([0.3, 1.1])
+    yaw0, yaw1 = -math.pi / 2 + 0.25, -math.pi / 2 - 0.2  # the seat faces the camera
     lift = 0.12 * np.sin(math.pi * alpha)
     poses = np.stack([make_pose(rot_z(yaw0 + a * (yaw1 - yaw0)),
                                 (*(p0 + a * (p1 - p0)), float(z))) for a, z in zip(alpha, lift)])
@@ -296,21 +302,22 @@ def _ball(atlas, seed, name, T, y, speed, x_range, radius=0.18, x_mid=0.0) -> Sc
 
 # --- camera -----------------------------------------------------------------------------------
 
-def camera_path(seed: int, T: int) -> np.ndarray:
+def camera_path(seed: int, T: int, pan: float = 1.0) -> np.ndarray:
     """(T, 4, 4) camera-to-world (OpenCV axes): a smooth hand-held sweep (~0.5-1.2 m over 2 s)
-    around (0, -1.35, 1.4) looking into the room, with a little 3-9 Hz shake."""
+    around (0, -1.5, 1.4) looking into the room, with a little 3-9 Hz shake. pan scales the
+    left-right sweep of the point looked at (1: +-0.8 m on the far wall)."""
     rng = rng_for(seed, "camera")
     t = np.arange(T) / FPS
     dur = (T - 1) / FPS
-    base = np.array([0.0, -1.35, 1.4])
-    amp = np.array([0.6, 0.25, 0.08]) * rng.uniform(0.85, 1.15, 3)
+    base = np.array([0.0, -1.5, 1.4])
+    amp = np.array([0.6, 0.2, 0.08]) * rng.uniform(0.85, 1.15, 3)
     om = 2 * math.pi / np.array([8.0, 11.0, 5.0]) * rng.uniform(0.9, 1.1, 3)
     # centre the sweep on the sequence's middle so short sequences move too
     ph = -om * dur / 2.0 + rng.uniform(-0.3, 0.3, 3) + np.array([0.0, math.pi / 2, 0.0])
     sgn = np.where(rng.uniform(size=3) < 0.5, -1.0, 1.0)
     pos = base + sgn * amp * np.sin(om * t[:, None] + ph)
-    tgt_base = np.array([0.1, 1.6, 0.75])
-    tamp = np.array([0.8, 0.0, 0.25]) * rng.uniform(0.8, 1.2, 3)
+    tgt_base = np.array([0.1, 1.6, 0.9])
+    tamp = np.array([0.8 * pan, 0.0, 0.2]) * rng.uniform(0.8, 1.2, 3)
     tom = 2 * math.pi / np.array([9.0, 1.0, 6.0]) * rng.uniform(0.9, 1.1, 3)
     tph = -tom * dur / 2.0 + rng.uniform(-0.5, 0.5, 3)
     target = tgt_base + tamp * np.sin(tom * t[:, None] + tph)
@@ -341,23 +348,22 @@ def intrinsics(width: int, height: int) -> np.ndarray:
 
 # --- the scene --------------------------------------------------------------------------------
 
-MOVER_SETS = {
-    "static": [],
-    "walker": ["walker"],
-    "demo": ["walker"],
-    "moved": ["chair"],
-    "crowd": ["walker_a", "walker_b", "ball"],
-}
-
-
 class Scene:
-    """Static room + furniture, dynamic objects, camera path and textures for one sequence."""
+    """Static room + furniture, dynamic objects, camera path and textures for one sequence.
+
+    movers: names out of walker, walker_a, walker_b, ball, chair (rosejax.data.synthetic.PRESETS
+    says which preset has which). T frames of width x height pixels; everything random comes
+    from ``seed`` through independent per-purpose streams (rng_for), so e.g. the static room
+    and camera path of a seed are the same in every preset.
+    """
 
     def __init__(self, movers: list[str], T: int, width: int, height: int, seed: int):
         self.T, self.W, self.H, self.seed = T, width, height, seed
+        self.preset = "custom"
         self.K = intrinsics(width, height)
-        self.c2w = camera_path(seed, T)
-        self.timestamps = T0 + np.arange(T) / FPS
+        # the moved chair must stay in view: a smaller pan when it is in the scene
+        self.c2w = camera_path(seed, T, pan=0.3 if "chair" in movers else 1.0)
+        self.timestamps = np.round(T0 + np.arange(T) / FPS, 6)  # = the values the files hold
         atlas = tx.TextureAtlas()
         self.static_objects = [_room(atlas, seed)] + _furniture(atlas, seed)
         dyn = []
@@ -383,6 +389,7 @@ class Scene:
         self._static_posed = []
         for obj in self.static_objects:
             self._static_posed += self._pose_parts(obj, obj.pose(0), -1)
+        self.cloud = CloudGrid(self._static_posed, self.atlas)
 
     @staticmethod
     def _pose_parts(obj, T_obj, owner):
@@ -490,6 +497,19 @@ class Scene:
                 id_best[sel] = np.where(better, np.int16(pid), id_best[sel])
         return t_best, id_best
 
+    def sdf(self, i: int, points: np.ndarray, dynamic: bool = True, static: bool = True):
+        """Reference: (N, 3) world points at frame i -> (distance to the nearest surface (N,)
+        (a lower bound near elliptic capsules), owner (N,): -1 static, k dynamic object k)."""
+        points = np.asarray(points, np.float64)
+        best = np.full(len(points), np.inf)
+        owner = np.full(len(points), -2, np.int64)
+        for part in self.posed_parts(i, dynamic=dynamic, static=static):
+            d = part.prim.sdf((points - part.c) @ part.R)
+            better = d < best
+            best = np.where(better, d, best)
+            owner = np.where(better, part.owner, owner)
+        return best, owner
+
     def cast_rays(self, i: int, origins: np.ndarray, dirs: np.ndarray, dynamic: bool = True,
                   static: bool = True):
         """Arbitrary world rays at frame i -> (t (N,) in units of |dir|, +inf for no hit;
@@ -508,14 +528,17 @@ class Scene:
             owner = np.where(better, part.owner, owner)
         return t_best, owner
 
-    def shade(self, parts, c2w, u, v, t, ids):
+    def shade(self, parts, c2w, u, v, t, ids, want_cells: bool = False):
         """Colour of nearest hits at pixel coords u, v (N,) -> (rgb (N, 3) float32,
-        key (N,) int32 = part index * 8 + face: equal keys = same smooth surface patch)."""
+        key (N,) int32 = part index * 8 + face: equal keys = same smooth surface patch,
+        cells (N,) int32 index of the static cloud cell hit, -1 for dynamic hits; only when
+        want_cells, else None)."""
         R_cam, o = c2w[:3, :3], c2w[:3, 3]
         X, Y = self._plane_coords(u, v)
         n = t.size
         rgb = np.empty((n, 3), np.float32)
         key = np.empty(n, np.int32)
+        cells = np.full(n, -1, np.int32) if want_cells else None
         order = np.argsort(ids, kind="stable")
         counts = np.bincount(ids.astype(np.int64) + 1, minlength=len(parts) + 1)
         starts = np.cumsum(counts)  # group pid occupies order[starts[pid]: starts[pid + 1]]
@@ -534,15 +557,50 @@ class Scene:
                   for k in range(3)]
             tid = part.tex[face] if part.tex.size > 1 else np.full(idx.size, part.tex[0])
             rgb[idx] = self.atlas.sample(tid, a, b) * shading(nw, pw)[:, None]
-            key[idx] = pid * 8 + face
+            key[idx] = face.astype(np.int32) + pid * 8
+            if want_cells and part.cells is not None:
+                cells[idx] = _cell_index(part.cells, face, a, b)
         if counts[0]:  # rays that hit nothing (cannot happen inside the closed room)
             rgb[order[: counts[0]]] = 0.0
             key[order[: counts[0]]] = -1
-        return rgb, key
+        return rgb, key, cells
+
+    def fine_factor(self) -> int:
+        """Rays per pixel side that fine_cells casts so that one ray's footprint at 2 m stays
+        below ~2/3 of a cloud cell (1 at 320x240 and above: no fine pass)."""
+        return max(1, int(math.ceil((2.0 / self.K[0, 0]) / (self.cloud.spacing / 1.5))))
+
+    def fine_cells(self, i: int) -> np.ndarray:
+        """The cloud cells hit by a k x k-per-pixel ray grid of frame i (k = fine_factor)."""
+        k = self.fine_factor()
+        out = [np.zeros(0, np.int32)]
+        if k <= 1:
+            return out[0]
+        parts = self.posed_parts(i)
+        gu = (np.arange(self.W * k) + 0.5) / k - 0.5
+        gv = (np.arange(self.H * k) + 0.5) / k - 0.5
+        t, ids = self.cast_grid(parts, self.c2w[i], gu, gv)
+        R_cam, o = self.c2w[i][:3, :3], self.c2w[i][:3, 3]
+        X, Y = self._plane_coords(gu, gv)
+        X = np.broadcast_to(X[None, :], t.shape).ravel()
+        Y = np.broadcast_to(Y[:, None], t.shape).ravel()
+        t, ids = t.ravel(), ids.ravel()
+        for pid, part in enumerate(parts):
+            if part.cells is None:
+                continue
+            idx = np.flatnonzero(ids == pid)
+            if idx.size == 0:
+                continue
+            ol = self._local_origin(part, o)
+            d = self._local_dirs(part, R_cam, X[idx], Y[idx])
+            face, a, b, *_ = part.prim.surface([ol[q] + t[idx] * d[q] for q in range(3)])
+            out.append(_cell_index(part.cells, face, a, b))
+        return np.concatenate(out)
 
     def render(self, i: int):
         """Frame i -> (rgb (H, W, 3) uint8, depth (H, W) float32, instance (H, W) uint8 with 0 =
-        static and k + 1 = dynamic object k).
+        static and k + 1 = dynamic object k, cells (H, W) int32: the static cloud cell each
+        pixel-centre ray hits, -1 on dynamic objects).
 
         Depth and instance come from the ray through each pixel centre. Colour: that ray's
         shaded hit, except at pixels whose 3x3 neighbourhood sees more than one surface patch
@@ -557,7 +615,7 @@ class Scene:
         depth, ids = self.cast_grid(parts, c2w, gu, gv)
         uu = np.broadcast_to(gu[None, :], (H, W)).ravel()
         vv = np.broadcast_to(gv[:, None], (H, W)).ravel()
-        col, key = self.shade(parts, c2w, uu, vv, depth.ravel(), ids.ravel())
+        col, key, cells = self.shade(parts, c2w, uu, vv, depth.ravel(), ids.ravel(), want_cells=True)
         col = col.reshape(H, W, 3)
         key = key.reshape(H, W)
         kp = np.pad(key, 1, mode="edge")
@@ -571,11 +629,20 @@ class Scene:
             su = (eu[:, None] + np.array([-0.25, 0.25, -0.25, 0.25])).ravel()
             sv = (ev[:, None] + np.array([-0.25, -0.25, 0.25, 0.25])).ravel()
             ts, ids_s = self.cast_points(parts, c2w, su, sv)
-            cs, _ = self.shade(parts, c2w, su, sv, ts, ids_s)
+            cs, _, _ = self.shade(parts, c2w, su, sv, ts, ids_s)
             col[ev, eu] = cs.reshape(-1, 4, 3).mean(axis=1)
         rgb = np.clip(np.rint(col * 255.0), 0, 255).astype(np.uint8)
         owners = np.array([p.owner + 1 for p in parts], np.uint8)
-        return rgb, depth, owners[ids]
+        return rgb, depth, owners[ids], cells.reshape(H, W)
+
+
+def _cell_index(cells, face, a, b) -> np.ndarray:
+    """Cloud cell index of surface coords (a, b) on ``face`` of a static part."""
+    off, n_a, inv_a, inv_b, n_b = cells
+    fi = face.astype(np.intp)
+    ia = np.clip((a * inv_a[fi]).astype(np.int32), 0, n_a[fi] - 1)
+    ib = np.clip((b * inv_b[fi]).astype(np.int32), 0, n_b[fi] - 1)
+    return off[fi] + ib * n_a[fi] + ia
 
 
 def shading(n, p) -> np.ndarray:
@@ -590,53 +657,55 @@ def shading(n, p) -> np.ndarray:
 
 # --- static point cloud -------------------------------------------------------------------------
 
-def static_surface_samples(scene: Scene, spacing: float = CLOUD_SPACING):
-    """Points on every static surface (world, (M, 3)), their shaded colours (M, 3) uint8 and
-    normals, without faces hidden inside other static solids or behind the room walls."""
-    pts, cols, nrms = [], [], []
-    posed = scene._static_posed
-    for part in posed:
-        p, n, face, a, b = part.prim.sample(spacing)
-        pw = p @ part.R.T + part.c
-        nw = n @ part.R.T
-        probe = pw + 0.002 * nw
-        keep = np.all((probe > ROOM_MIN) & (probe < ROOM_MAX), axis=1)
-        for other in posed:
-            if other is part or isinstance(other.prim, Room):
-                continue
-            keep &= ~other.prim.inside((probe - other.c) @ other.R)
-        pw, nw, face, a, b = pw[keep], nw[keep], face[keep], a[keep], b[keep]
-        tid = part.tex[face]
-        alb = scene.atlas.sample(tid, a.astype(np.float32), b.astype(np.float32))
-        c = alb * shading(nw.T.astype(np.float32), pw.T.astype(np.float32))[:, None]
-        pts.append(pw), nrms.append(nw), cols.append(np.clip(np.rint(c * 255), 0, 255).astype(np.uint8))
-    return np.concatenate(pts), np.concatenate(cols), np.concatenate(nrms)
+class CloudGrid:
+    """Samples of every static surface on regular cells: each face of each static part is cut
+    into cells of side <= spacing in its (a, b) surface coordinates (cylinder caps: half that,
+    keeping the cells that overlap the disc); a cell's sample is the surface point at its centre
+    (on caps, clipped into the disc), so every surface point lies within spacing / sqrt(2) of its
+    cell's sample. A cell is *seen* when a pixel-centre ray of some frame hits it (or, at low
+    resolutions, a ray of a finer grid: see Scene.fine_cells). Samples are only computed for the
+    cells asked for (``samples``)."""
 
+    def __init__(self, parts: list[PosedPart], atlas, spacing: float = CLOUD_SPACING):
+        self.atlas = atlas
+        self.spacing = spacing
+        self.faces = []  # (offset, part, face, n_a, n_b, cell)
+        total = 0
+        for part in parts:
+            prim = part.prim
+            off, na, nb, ia, ib = [], [], [], [], []
+            for f, ((ea, eb), cs) in enumerate(zip(prim.face_extents(), prim.cell_sizes(spacing))):
+                n_a, n_b = max(1, int(math.ceil(ea / cs - 1e-9))), max(1, int(math.ceil(eb / cs - 1e-9)))
+                cell = (ea / n_a, eb / n_b)
+                self.faces.append((total, part, f, n_a, n_b, cell))
+                off.append(total), na.append(n_a), nb.append(n_b), ia.append(1 / cell[0]), ib.append(1 / cell[1])
+                total += n_a * n_b
+            part.cells = (np.array(off, np.int32), np.array(na, np.int32), np.array(ia, np.float32),
+                          np.array(ib, np.float32), np.array(nb, np.int32))
+        self.size = total
+        self._offsets = np.array([f[0] for f in self.faces] + [total], np.int64)
 
-class VisibilityAccumulator:
-    """Marks surface samples seen in any frame: the sample projects inside the image and its
-    camera z agrees with the frame's depth at the nearest pixel (|z - d| <= 3 % z + 1 cm), so
-    samples hidden by static or dynamic occluders in every frame are dropped."""
+    def new_seen(self) -> np.ndarray:
+        return np.zeros(self.size, bool)
 
-    def __init__(self, points: np.ndarray, K: np.ndarray, width: int, height: int):
-        self.points = points
-        self.K = K
-        self.W, self.H = width, height
-        self.seen = np.zeros(len(points), bool)
-
-    def add(self, c2w: np.ndarray, depth: np.ndarray) -> None:
-        idx = np.flatnonzero(~self.seen)
-        if idx.size == 0:
-            return
-        R, o = c2w[:3, :3], c2w[:3, 3]
-        pc = (self.points[idx] - o) @ R
-        z = pc[:, 2]
-        front = z > NEAR
-        idx, pc, z = idx[front], pc[front], z[front]
-        u = np.rint(self.K[0, 0] * pc[:, 0] / z + self.K[0, 2]).astype(np.int64)
-        v = np.rint(self.K[1, 1] * pc[:, 1] / z + self.K[1, 2]).astype(np.int64)
-        inb = (u >= 0) & (u < self.W) & (v >= 0) & (v < self.H)
-        idx, u, v, z = idx[inb], u[inb], v[inb], z[inb]
-        d = depth[v, u]
-        ok = np.abs(z - d) <= 0.03 * z + 0.01
-        self.seen[idx[ok]] = True
+    def samples(self, cells: np.ndarray):
+        """Cell indices -> (points (M, 3) world, normals (M, 3), colours (M, 3) uint8) of the
+        valid ones (cap cells that miss the disc are dropped)."""
+        cells = np.unique(np.asarray(cells, np.int64))
+        grp = np.searchsorted(self._offsets, cells, side="right") - 1
+        pts, nrm, cols = [], [], []
+        for g in np.unique(grp):
+            off, part, f, n_a, n_b, cell = self.faces[g]
+            local = cells[grp == g] - off
+            aa = (local % n_a + 0.5) * cell[0]
+            bb = (local // n_a + 0.5) * cell[1]
+            p, n, ok = part.prim.surface_point(f, aa, bb, cell)
+            p, n, aa, bb = p[ok], n[ok], aa[ok], bb[ok]
+            pw = p @ part.R.T + part.c
+            nw = n @ part.R.T
+            alb = self.atlas.sample(np.full(aa.size, part.tex[f]), aa.astype(np.float32), bb.astype(np.float32))
+            c = alb * shading(nw.T.astype(np.float32), pw.T.astype(np.float32))[:, None]
+            pts.append(pw), nrm.append(nw), cols.append(np.clip(np.rint(c * 255), 0, 255).astype(np.uint8))
+        if not pts:
+            return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        return np.concatenate(pts), np.concatenate(nrm), np.concatenate(cols)

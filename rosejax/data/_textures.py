@@ -22,32 +22,40 @@ import numpy as np
 TEXEL_M: float = 0.01
 #: noise lattice spacings (metres) and relative amplitudes of the default fractal noise
 FBM_SCALES: tuple[float, ...] = (0.8, 0.4, 0.2, 0.1, 0.05, 0.025)
-FBM_GAINS: tuple[float, ...] = (1.0, 0.8, 0.65, 0.5, 0.42, 0.35)
+FBM_GAINS: tuple[float, ...] = (1.0, 0.85, 0.75, 0.65, 0.6, 0.55)
 
 
 # --- noise ------------------------------------------------------------------------------------
 
-def _catmull_rom_matrix(n_out: int, step: float, n_lat: int, periodic: bool) -> np.ndarray:
-    """(n_out, n_lat) interpolation matrix: texel centre i sits at lattice coordinate
-    (i + 0.5) * step (+1 when not periodic, so that tap -1 exists)."""
+#: mean std of Catmull-Rom interpolated unit-Gaussian lattice noise in 2D (~0.87 per axis)
+_CR_STD: float = 0.75
+
+
+def _catmull_rom_taps(n_out: int, step: float, n_lat: int, periodic: bool):
+    """Interpolation taps: texel centre i sits at lattice coordinate (i + 0.5) * step (+1 when
+    not periodic, so that tap -1 exists) -> (idx (n_out, 4), weights (n_out, 4))."""
     pos = (np.arange(n_out) + 0.5) * step + (0.0 if periodic else 1.0)
     i0 = np.floor(pos).astype(np.int64)
-    f = pos - i0
+    f = (pos - i0)[:, None]
     f2, f3 = f * f, f * f * f
-    w = np.stack([-0.5 * f3 + f2 - 0.5 * f,
-                  1.5 * f3 - 2.5 * f2 + 1.0,
-                  -1.5 * f3 + 2.0 * f2 + 0.5 * f,
-                  0.5 * f3 - 0.5 * f2], axis=1)
+    w = np.concatenate([-0.5 * f3 + f2 - 0.5 * f,
+                        1.5 * f3 - 2.5 * f2 + 1.0,
+                        -1.5 * f3 + 2.0 * f2 + 0.5 * f,
+                        0.5 * f3 - 0.5 * f2], axis=1).astype(np.float32)
     idx = i0[:, None] + np.arange(-1, 3)[None, :]
     idx = idx % n_lat if periodic else np.clip(idx, 0, n_lat - 1)
-    m = np.zeros((n_out, n_lat))
-    np.add.at(m, (np.repeat(np.arange(n_out), 4), idx.ravel()), w.ravel())
-    return m
+    return idx, w
+
+
+def _interp_rows(lattice: np.ndarray, taps) -> np.ndarray:
+    idx, w = taps
+    return (lattice[idx[:, 0]] * w[:, 0:1] + lattice[idx[:, 1]] * w[:, 1:2]
+            + lattice[idx[:, 2]] * w[:, 2:3] + lattice[idx[:, 3]] * w[:, 3:4])
 
 
 def value_noise(rng: np.random.Generator, shape: tuple[int, int], texel: tuple[float, float],
                 scale: tuple[float, float], wrap: bool = False) -> np.ndarray:
-    """(rows, cols) Catmull-Rom interpolated lattice noise, unit std. texel = (row, col) texel
+    """(rows, cols) Catmull-Rom interpolated lattice noise, about unit std. texel = (row, col) texel
     size in metres, scale = (row, col) lattice spacing in metres; wrap: periodic along cols
     (the lattice then has a whole number of cells around)."""
     rows, cols = shape
@@ -58,21 +66,21 @@ def value_noise(rng: np.random.Generator, shape: tuple[int, int], texel: tuple[f
     else:
         n_c = int(math.ceil(cols * texel[1] / scale[1])) + 4
         step_c = texel[1] / scale[1]
-    lattice = rng.standard_normal((n_r, n_c))
-    mr = _catmull_rom_matrix(rows, texel[0] / scale[0], n_r, False)
-    mc = _catmull_rom_matrix(cols, step_c, n_c, wrap)
-    out = mr @ lattice @ mc.T
-    return (out / max(out.std(), 1e-6)).astype(np.float32)
+    lattice = rng.standard_normal((n_r, n_c), dtype=np.float32)
+    out = _interp_rows(lattice, _catmull_rom_taps(rows, texel[0] / scale[0], n_r, False))
+    out = _interp_rows(np.ascontiguousarray(out.T), _catmull_rom_taps(cols, step_c, n_c, wrap)).T
+    # a fixed normalisation (not the sample std, which is unstable on small textures)
+    return np.ascontiguousarray(out / _CR_STD, dtype=np.float32)
 
 
 def fbm(rng: np.random.Generator, shape, texel, wrap: bool = False, scales=FBM_SCALES,
         gains=FBM_GAINS, stretch: float = 1.0) -> np.ndarray:
-    """Fractal sum of value noise octaves, unit std. stretch > 1 elongates features along cols
+    """Fractal sum of value noise octaves, about unit std. stretch > 1 elongates features along cols
     (wood grain)."""
     acc = np.zeros(shape, np.float32)
     for s, g in zip(scales, gains):
         acc += g * value_noise(rng, shape, texel, (s, s * stretch), wrap)
-    return acc / max(float(acc.std()), 1e-6)
+    return acc / np.float32(math.sqrt(sum(g * g for g in gains)))
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -106,13 +114,41 @@ def _lum_noise(rng, shape, texel, wrap, amp):
 
 # --- materials: (rng, shape, texel, wrap, **kw) -> (rows, cols, 3) albedo ----------------------
 
+def _speckle(rng, shape, texel, wrap, scale=0.02, density=1.7):
+    """Sparse soft spots (stucco, dirt): 0 background, up to 1 inside a spot."""
+    n = value_noise(rng, shape, texel, (scale, scale), wrap)
+    return np.clip((n - density) / 0.5, 0.0, 1.0)
+
+
 def plaster(rng, shape, texel, wrap=False, base=None):
-    """Painted wall: two tones mixed by fractal noise, fine grain, soft blotches."""
+    """Painted wall: two tones mixed by fractal noise, fine grain, dark and light specks."""
     c0 = random_color(rng) if base is None else np.asarray(base, np.float32)
     c1 = np.clip(c0 * rng.uniform(0.55, 0.8) + rng.uniform(-0.12, 0.12, 3), 0.03, 0.97)
     w = _smooth(fbm(rng, shape, texel, wrap), 1.2)
-    img = _mix(c0, c1, w) * _lum_noise(rng, shape, texel, wrap, 0.16)
+    img = _mix(c0, c1, w) * _lum_noise(rng, shape, texel, wrap, 0.2)
+    img *= (1.0 - 0.45 * _speckle(rng, shape, texel, wrap))[..., None]
+    img = _mix(img, np.broadcast_to(np.float32(0.92), img.shape), 0.5 * _speckle(rng, shape, texel, wrap, 0.03))
     return img
+
+
+def bricks(rng, shape, texel, wrap=False, size=(0.24, 0.075), mortar=0.011):
+    """Running-bond brick wall: per-brick tone, rough noise, mortar joints."""
+    a, b = _coords(shape, texel)
+    bw, bh = size
+    row = np.floor(b / bh)
+    aa = a / bw + 0.5 * (row % 2)
+    col = np.floor(aa)
+    fa, fb = aa - col, (b / bh) % 1.0
+    edge = np.minimum(np.minimum(fa, 1 - fa) * bw, np.minimum(fb, 1 - fb) * bh)
+    in_brick = _smooth(edge - mortar / 2.0, texel[0] * 0.7)
+    c0 = random_color(rng, sat=(0.45, 0.75), val=(0.4, 0.7), hue=rng.uniform(0.0, 0.08))
+    jitter = (np.sin(row * 91.7 + col * 47.3) * 43758.5453) % 1.0  # per-brick hash in [0, 1)
+    tone = (0.7 + 0.55 * jitter)[..., None] * c0
+    img = tone * _lum_noise(rng, shape, texel, wrap, 0.16)
+    img *= (1.0 - 0.4 * _speckle(rng, shape, texel, wrap, 0.02, 1.5))[..., None]
+    mortar_c = random_color(rng, sat=(0.0, 0.1), val=(0.6, 0.8))
+    return _mix(np.broadcast_to(mortar_c, img.shape) * _lum_noise(rng, shape, texel, wrap, 0.1),
+                img, np.broadcast_to(in_brick, shape))
 
 
 def wallpaper(rng, shape, texel, wrap=False):
@@ -165,8 +201,10 @@ def wood(rng, shape, texel, wrap=False, plank=None, base=None):
     gap = np.minimum(fb, 1.0 - fb) * plank
     tone = 1.0 + 0.25 * np.sin(ib * 12.9898 + 4.1) * np.cos(ib * 78.233)
     grain = fbm(rng, shape, texel, wrap, scales=(0.4, 0.12, 0.05, 0.025),
-                gains=(1.0, 0.8, 0.6, 0.5), stretch=6.0)
-    img = c0 * tone[..., None] * (1.0 + 0.28 * grain[..., None])
+                gains=(1.0, 0.9, 0.8, 0.7), stretch=6.0)
+    img = c0 * tone[..., None] * (1.0 + 0.3 * grain[..., None])
+    knots = _speckle(rng, shape, texel, wrap, 0.03, 1.9)
+    img *= (1.0 - 0.5 * knots)[..., None]
     img = img * (0.45 + 0.55 * _smooth(gap - 0.004, texel[0] * 0.7))[..., None]
     return np.broadcast_to(img, (*shape, 3)).copy()
 
@@ -187,32 +225,33 @@ def books(rng, shape, texel, wrap=False, shelf=0.36, board=0.025):
     """Front of a bookshelf: rows of book spines of random width, height and colour."""
     rows, cols = shape
     a, b = _coords(shape, texel)
-    img = np.empty((rows, cols, 3), np.float32)
+    a, b = a[0], b[:, 0]
     frame_c = random_color(rng, sat=(0.3, 0.6), val=(0.25, 0.5), hue=0.07)
+    img = np.empty((rows, cols, 3), np.float32)
     img[:] = frame_c
-    back_c = frame_c * 0.45
-    height = rows * texel[0]
-    width = cols * texel[1]
+    height, width = rows * texel[0], cols * texel[1]
     z = board
     while z < height - board:
         top = min(z + shelf - board, height - board)
+        r0, r1 = int(z / texel[0]), min(rows, int(math.ceil(top / texel[0])) + 1)
+        img[r0:r1] *= 0.45  # dark back of the shelf between and above the books
         x = board
         while x < width - board:
             w = rng.uniform(0.018, 0.06)
             h = rng.uniform(0.6, 0.95) * (top - z)
             x1 = min(x + w, width - board)
+            c0, c1 = int(x / texel[1]), min(cols, int(math.ceil(x1 / texel[1])) + 1)
+            aa, bb = a[c0:c1][None, :], b[r0:r1][:, None]
             c = random_color(rng, sat=(0.3, 0.85), val=(0.25, 0.9))
-            in_a = _smooth(np.minimum(a - x, x1 - a) - 0.002, texel[1] * 0.6)
-            in_b = _smooth(np.minimum(b - z, z + h - b), texel[0] * 0.6)
-            band = (rng.uniform() < 0.5) * _smooth(0.012 - np.abs(b - (z + 0.75 * h)), texel[0])
+            in_a = _smooth(np.minimum(aa - x, x1 - aa) - 0.002, texel[1] * 0.6)
+            in_b = _smooth(np.minimum(bb - z, z + h - bb), texel[0] * 0.6)
+            band = (rng.uniform() < 0.5) * _smooth(0.012 - np.abs(bb - (z + 0.75 * h)), texel[0])
             spine = c * (1.0 - 0.45 * band)[..., None]
             m = (in_a * in_b)[..., None]
-            img = img * (1.0 - m) + spine * m
+            sub = img[r0:r1, c0:c1]
+            img[r0:r1, c0:c1] = sub * (1.0 - m) + spine * m
             x = x1 + rng.uniform(0.0, 0.006)
-        # dark back wall above the books of this shelf is visible between spines' tops
         z = top + board
-    # shelf gaps (between the book tops and the next board) show the dark back
-    _ = back_c
     return img * _lum_noise(rng, shape, texel, wrap, 0.08)
 
 
@@ -306,7 +345,7 @@ def ball(rng, shape, texel, wrap=True):
 
 
 MATERIALS = {
-    "plaster": plaster, "wallpaper": wallpaper, "tiles": tiles, "wood": wood, "fabric": fabric,
+    "plaster": plaster, "bricks": bricks, "wallpaper": wallpaper, "tiles": tiles, "wood": wood, "fabric": fabric,
     "books": books, "painted": painted, "ceiling": ceiling, "poster": poster,
     "clothes": clothes, "head": head, "ball": ball,
 }

@@ -1,0 +1,107 @@
+"""TSDF fusion of depth maps and marching cubes (scikit-image): a mesh of the static scene.
+
+The SLAM fuses the map's rendered depth at its keyframes; anything else that has depth maps,
+poses and intrinsics can call :func:`tsdf_fusion` too. Host-side numpy: the volume is a plain
+array and scikit-image's marching cubes runs on the CPU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from skimage.measure import marching_cubes
+
+from rosejax.errors import InputError
+
+#: truncation distance in voxels when none is given (KinectFusion-style, a few voxels)
+DEFAULT_TRUNCATION_VOXELS: float = 4.0
+#: the volume's bounds extend this many truncation distances beyond the observed points
+BOUNDS_MARGIN: float = 1.5
+#: refuse volumes larger than this many voxels (about 1.2 GB of float32 state)
+MAX_VOXELS: int = 100_000_000
+
+
+def _backproject(depth, K, c2w, stride=4):
+    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
+    z = depth[v, u]
+    ok = np.isfinite(z) & (z > 0)
+    u, v, z = u[ok], v[ok], z[ok]
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def tsdf_fusion(
+    depths: np.ndarray,  # (T, H, W) metres, 0 / NaN = no measurement
+    c2w: np.ndarray,  # (T, 4, 4) camera-to-world
+    K: np.ndarray,  # (3, 3)
+    voxel_size: float,
+    *,
+    colors: np.ndarray | None = None,  # (T, H, W, 3) uint8 or float in [0, 1]
+    valid: np.ndarray | None = None,  # (T, H, W) bool: pixels allowed to fuse (e.g. static)
+    truncation: float | None = None,
+    max_depth: float | None = None,
+) -> trimesh.Trimesh:
+    """Fuse depth maps into a truncated signed distance volume and extract its zero level set."""
+    depths = np.asarray(depths, np.float32)
+    if depths.ndim != 3 or len(depths) == 0:
+        raise InputError(f"depths has shape {depths.shape}, expected (T, H, W) with T >= 1")
+    if c2w.shape != (len(depths), 4, 4):
+        raise InputError(f"c2w has shape {c2w.shape}, expected ({len(depths)}, 4, 4)")
+    if not (np.isfinite(voxel_size) and voxel_size > 0):
+        raise InputError(f"voxel_size = {voxel_size}, expected a positive size in metres")
+    trunc = float(truncation or DEFAULT_TRUNCATION_VOXELS * voxel_size)
+    dep = np.where(np.isfinite(depths), depths, 0.0)
+    if max_depth is not None:
+        dep = np.where(dep <= max_depth, dep, 0.0)
+    if valid is not None:
+        dep = np.where(valid, dep, 0.0)
+    pts = np.concatenate([_backproject(d, K, p) for d, p in zip(dep, c2w)])
+    if len(pts) == 0:
+        raise InputError("tsdf_fusion: no valid depth in any frame")
+    lo = pts.min(0) - BOUNDS_MARGIN * trunc
+    hi = pts.max(0) + BOUNDS_MARGIN * trunc
+    dims = np.ceil((hi - lo) / voxel_size).astype(int) + 1
+    if np.prod(dims) > MAX_VOXELS:
+        raise InputError(f"volume of {dims.tolist()} voxels at {voxel_size} m exceeds {MAX_VOXELS}; "
+                         f"use a larger voxel_size")
+    # voxel centres, world frame, flattened (V, 3)
+    grid = np.stack(np.meshgrid(*(np.arange(n, dtype=np.float32) for n in dims), indexing="ij"), -1)
+    centres = (grid.reshape(-1, 3) * voxel_size + lo).astype(np.float32)
+    tsdf = np.ones(len(centres), np.float32)
+    weight = np.zeros(len(centres), np.float32)
+    rgb = np.zeros((len(centres), 3), np.float32) if colors is not None else None
+    h, w = dep.shape[1:]
+    for t in range(len(dep)):
+        w2c = np.linalg.inv(c2w[t])
+        cam = centres @ w2c[:3, :3].T.astype(np.float32) + w2c[:3, 3].astype(np.float32)
+        z = cam[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.rint(K[0, 0] * cam[:, 0] / zs + K[0, 2]).astype(np.int64)
+        v = np.rint(K[1, 1] * cam[:, 1] / zs + K[1, 2]).astype(np.int64)
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = np.nonzero(inside)[0]
+        d = dep[t][v[idx], u[idx]]
+        sdf = d - z[idx]
+        use = (d > 0) & (sdf > -trunc)  # behind the surface by more than trunc: unknown
+        idx, sdf = idx[use], sdf[use]
+        val = np.minimum(1.0, sdf / trunc)
+        wt = weight[idx]
+        tsdf[idx] = (tsdf[idx] * wt + val) / (wt + 1)
+        if rgb is not None:
+            c = np.asarray(colors[t], np.float32)
+            c = c / 255.0 if colors.dtype == np.uint8 else c
+            rgb[idx] = (rgb[idx] * wt[:, None] + c[v[idx], u[idx]]) / (wt[:, None] + 1)
+        weight[idx] = wt + 1
+    vol = tsdf.reshape(dims)
+    observed = weight.reshape(dims) > 0
+    if not observed.any() or vol[observed].min() > 0 or vol[observed].max() < 0:
+        raise InputError("tsdf_fusion: the volume has no zero crossing (no surface observed)")
+    verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(voxel_size,) * 3, mask=observed)
+    verts = verts + lo
+    vcol = None
+    if rgb is not None:
+        near = np.clip(np.rint((verts - lo) / voxel_size).astype(int), 0, dims - 1)
+        flat = np.ravel_multi_index(near.T, dims)
+        vcol = (np.clip(rgb[flat], 0, 1) * 255 + 0.5).astype(np.uint8)
+    return trimesh.Trimesh(vertices=verts, faces=faces, vertex_colors=vcol, process=False)
