@@ -16,11 +16,11 @@ TRANSMITTANCE_MIN: float = 1e-4
 #: Gaussians whose camera-space depth is <= this are culled
 NEAR_PLANE: float = 0.01
 #: side of a square screen tile, in pixels
-TILE_SIZE: int = 16
+TILE_SIZE: int = 8
 #: number of depth-sorted Gaussians each tile composites per step of the tile loop
 CHUNK_SIZE: int = 32
 #: tiles composited together in one loop (sorted by list length; G x P x B floats stay in cache)
-TILE_GROUP: int = 16
+TILE_GROUP: int = 64
 
 # --- PLY / spherical harmonics --------------------------------------------------------------
 #: degree-0 real spherical-harmonics constant, 1 / (2 sqrt(pi)); color = SH_C0 * f_dc + 0.5

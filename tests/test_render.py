@@ -201,3 +201,22 @@ def test_compiled_render_and_grad_inside_jit():
 def test_small_scene_matches_reference_eagerly():
     """The same comparison with jit disabled, so the Python-level logic runs op by op."""
     _compare(random_gaussians(12, seed=11, d=2), tilted_pose(), small_camera(20, 13), jnp.array([0.0, 1.0, 0.5]))
+
+
+@pytest.mark.compiled
+def test_host_and_xla_binning_agree():
+    """The numpy binning used on the CPU and the XLA binning used elsewhere give identical lists."""
+    from rosejax.render.project import footprint_extent, project
+    from rosejax.render.rasterize import bin_gaussians_host, bin_gaussians_xla
+
+    g, cam = random_gaussians(300, seed=12, scale=(0.01, 0.3)), small_camera(70, 45)
+    p = project(g, tilted_pose(), cam)
+    ext = footprint_extent(p)
+    need = int(required_capacity(g, tilted_pose(), cam))
+    for cap in (need, need + 100, need // 2):  # exact, roomy, and overflowing buffers
+        a = jax.jit(lambda p, e: bin_gaussians_host(p.means2d, p.depths, e, p.visible, 70, 45, cap))(p, ext)
+        b = jax.jit(lambda p, e: bin_gaussians_xla(p.means2d, p.depths, e, p.visible, 70, 45, cap))(p, ext)
+        assert int(a.n_intersections) == int(b.n_intersections) == need
+        if cap >= need:
+            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

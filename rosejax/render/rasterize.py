@@ -23,6 +23,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.constants import ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, TILE_GROUP, TILE_SIZE, TRANSMITTANCE_MIN
@@ -65,8 +66,8 @@ def count_intersections(means2d, extent, visible, width: int, height: int) -> In
     return jnp.sum(w * h)
 
 
-def bin_gaussians(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
-    """Sorted (tile, depth) intersection lists in a buffer of ``capacity`` slots."""
+def bin_gaussians_xla(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
+    """Sorted (tile, depth) intersection lists in a buffer of ``capacity`` slots (XLA ops)."""
     ntx, nty = tile_grid(width, height)
     n_tiles = ntx * nty
     n = means2d.shape[0]
@@ -101,6 +102,53 @@ def bin_gaussians(means2d, depths, extent, visible, width: int, height: int, cap
         tile_start=bounds[:-1].astype(jnp.int32),
         tile_count=(bounds[1:] - bounds[:-1]).astype(jnp.int32),
         n_intersections=total.astype(jnp.int32),
+    )
+
+
+def _bin_numpy(x0, y0, w, h, depths, ntx: int, n_tiles: int, capacity: int):
+    """The binning of ``bin_gaussians_xla`` in numpy: same slots, same order, same outputs."""
+    n = len(depths)
+    order = np.argsort(depths, kind="stable").astype(np.int64)
+    cnt = (w.astype(np.int64) * h)[order]
+    total = int(cnt.sum())
+    used = min(total, capacity)
+    rank = np.repeat(np.arange(n), cnt)[:used]
+    local = np.arange(used) - (np.cumsum(cnt) - cnt)[rank]
+    gid = order[rank]
+    wg = np.maximum(w[gid], 1)
+    tile = (y0[gid] + local // wg) * ntx + (x0[gid] + local % wg)
+    key = np.sort(tile * n + rank, kind="quicksort")  # unique keys: no stability needed
+    tile_sorted = key // n
+    ids = np.zeros(capacity, np.int32)
+    ids[:used] = order[key % n]
+    bounds = np.searchsorted(tile_sorted, np.arange(n_tiles + 1))
+    return (ids, bounds[:-1].astype(np.int32), np.diff(bounds).astype(np.int32),
+            np.int32(min(total, 2**31 - 1)))
+
+
+def bin_gaussians_host(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
+    """``bin_gaussians_xla`` through a host callback: numpy's sorts are ~10x faster than XLA's
+    on the CPU, and binning has no gradient, so leaving the traced graph here costs nothing."""
+    ntx, nty = tile_grid(width, height)
+    n_tiles = ntx * nty
+    x0, y0, w, h = tile_ranges(means2d, extent, visible, width, height)
+    shapes = (jax.ShapeDtypeStruct((capacity,), jnp.int32), jax.ShapeDtypeStruct((n_tiles,), jnp.int32),
+              jax.ShapeDtypeStruct((n_tiles,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
+    fn = lambda *a: _bin_numpy(*(np.asarray(x) for x in a), ntx, n_tiles, capacity)  # noqa: E731
+    ids, start, count, total = jax.pure_callback(
+        fn, shapes, x0, y0, w, h, jax.lax.stop_gradient(depths), vmap_method="sequential")
+    return TileBins(ids, start, count, total)
+
+
+def bin_gaussians(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
+    """Sorted (tile, depth) intersection lists: numpy on the CPU, XLA ops elsewhere."""
+    if means2d.shape[0] == 0:
+        return bin_gaussians_xla(means2d, depths, extent, visible, width, height, capacity)
+    args = (means2d, depths, extent, visible)
+    return jax.lax.platform_dependent(
+        *args,
+        cpu=lambda *a: bin_gaussians_host(*a, width, height, capacity),
+        default=lambda *a: bin_gaussians_xla(*a, width, height, capacity),
     )
 
 
