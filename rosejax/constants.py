@@ -21,6 +21,8 @@ TILE_SIZE: int = 8
 CHUNK_SIZE: int = 32
 #: tiles composited together in one loop (sorted by list length; G x P x B floats stay in cache)
 TILE_GROUP: int = 64
+#: independent tile-group loops per render; XLA's CPU runtime runs independent loops on separate threads
+PARALLEL_STREAMS: int = 2
 
 # --- PLY / spherical harmonics --------------------------------------------------------------
 #: degree-0 real spherical-harmonics constant, 1 / (2 sqrt(pi)); color = SH_C0 * f_dc + 0.5

@@ -16,7 +16,8 @@ from rosejax.geometry.epipolar import (FundamentalResult, estimate_fundamental, 
 from rosejax.geometry.flow import FlowResult, dense_flow, fb_error, flow_with_check, make_dis
 from rosejax.geometry.twoview import (FocalEstimate, PairGeometry, TwoViewResult, auto_pairs,
                                       depth_confidence, essential_cost, estimate_focal,
-                                      focal_from_correspondences, focal_from_fundamentals,
+                                      focal_from_stars, focal_from_fundamentals, Star, build_stars,
+                                      bundle_adjust_stars, BundleResult, pair_observations,
                                       initialize_from_video, initialize_two_view, intrinsics,
                                       pair_geometry, principal_point, refine_focal_and_poses,
                                       relative_pose, select_second_frame, triangulate_flow)
@@ -27,7 +28,7 @@ __all__ = [
     "FlowResult", "FocalEstimate", "FundamentalResult", "PairGeometry", "TwoViewResult",
     "WarpResult", "auto_pairs", "backproject", "dense_flow", "depth_confidence",
     "essential_cost", "estimate_focal", "estimate_fundamental", "fb_error", "fit_fundamental",
-    "flow_with_check", "focal_from_correspondences", "focal_from_fundamentals",
+    "flow_with_check", "focal_from_stars", "Star", "build_stars", "bundle_adjust_stars", "BundleResult", "pair_observations", "focal_from_fundamentals",
     "initialize_from_video", "initialize_two_view", "intrinsics", "make_dis", "overlap_ratio",
     "pair_geometry", "principal_point", "project", "refine_focal_and_poses", "relative_pose",
     "sample_correspondences", "sampson_distance", "sampson_distance_reference", "sampson_map",

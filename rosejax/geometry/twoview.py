@@ -44,13 +44,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Literal, NamedTuple, Sequence
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
+import scipy.sparse
 from jaxtyping import Array, Bool, Float
 
 from rosejax.errors import InputError
@@ -70,6 +71,22 @@ REFINE_LOSS_SCALE_PX: float = 1.0
 #: correspondences per pair used by the joint refinement (random subset of the RANSAC inliers)
 REFINE_POINTS_PER_PAIR: int = 600
 REFINE_MAX_NFEV: int = 200
+#: points per star in the bundle adjustment (random subset of the multi-view grid tracks)
+STAR_POINTS: int = 400
+#: a star (or one of its views) needs this many usable points to take part
+MIN_POINTS_PER_STAR: int = 30
+#: observations with a reprojection residual above this (px) are dropped before the final solve
+BA_OUTLIER_PX: float = 3.0
+#: relative cost / step tolerance of the bundle adjustment: 1e-6 stops once f moves < ~0.01 %
+BA_FTOL: float = 1e-6
+#: Levenberg-Marquardt iterations per solve, initial / largest damping
+BA_MAX_ITERS: int = 50
+LM_LAMBDA0: float = 1e-3
+LM_LAMBDA_MAX: float = 1e8
+#: Gauss-Newton steps of the closed-form per-point inverse depth
+INV_DEPTH_GN_STEPS: int = 2
+#: smallest inverse depth (unit-baseline units): points at most 1e6 baselines away
+RHO_MIN: float = 1e-6
 
 # --- pair selection --------------------------------------------------------------------------
 #: median flow (px, at 640 wide) a pair needs: with DIS MEDIUM's ~0.2 px error, 25 px of motion
@@ -164,15 +181,6 @@ def focal_from_fundamentals(Fs: np.ndarray, width: int, height: int,
 
 def _skew(t: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def _rodrigues(r: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) -> rotation matrix (3, 3)."""
-    theta = float(np.linalg.norm(r))
-    if theta < 1e-12:
-        return np.eye(3) + _skew(r)
-    k = _skew(r / theta)
-    return np.eye(3) + math.sin(theta) * k + (1.0 - math.cos(theta)) * (k @ k)
 
 
 def _tangent_basis(t: np.ndarray) -> np.ndarray:
@@ -330,6 +338,361 @@ def auto_pairs(n_frames: int, gaps: Sequence[int] = AUTO_PAIR_GAPS,
     return [(i, i + g) for i in range(0, n_frames, stride) for g in gaps if i + g < n_frames]
 
 
+# --- multi-view "star" bundle adjustment -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Star:
+    """Grid points of one reference frame followed by flow into V other frames.
+
+    Direct flows ref -> view (not chained) give multi-view tracks without drift; the views of one
+    star share the points' depths, which is what makes the bundle adjustment constrain f far
+    better than independent two-view fits (a scale-consistent three-or-more-view geometry).
+    """
+
+    ref: int
+    views: tuple[int, ...]  # V frame indices
+    pts: np.ndarray  # (N, 2) float64 pixels (u, v) in the reference frame
+    obs: np.ndarray  # (V, N, 2) float64 pixels in each view
+    mask: np.ndarray  # (V, N) bool: fb-consistent and an F inlier of that pair
+    Fs: np.ndarray  # (V, 3, 3) each pair's RANSAC F (ref -> view)
+
+
+def pair_observations(geo: PairGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All grid points of a pair: (pts (N, 2), obs (N, 2), usable (N,) bool).
+
+    Usable: flow confidence above MIN_FLOW_CONFIDENCE and within the RANSAC threshold of the
+    pair's F. The grid is the same for every pair of one size, so pairs sharing a reference frame
+    share points.
+    """
+    h, w = geo.flow.flow.shape[:2]
+    pts, obs, conf = epipolar.sample_correspondences(geo.flow.flow, geo.flow.confidence,
+                                                     max_points=h * w, min_confidence=-1.0)
+    hom = lambda x: np.c_[x, np.ones(len(x))]  # noqa: E731
+    res = _signed_sampson(geo.fundamental.F, hom(pts), hom(obs))
+    usable = (conf > MIN_FLOW_CONFIDENCE) & (np.abs(res) < epipolar.RANSAC_THRESHOLD_PX)
+    return pts, obs, usable
+
+
+def build_stars(observations: dict, max_points: int = STAR_POINTS,
+                seed: int = epipolar.RNG_SEED) -> list[Star]:
+    """Group pair observations {(i, j): (pts, obs, usable, F)} by reference frame i into stars.
+
+    Keeps points usable in at least min(2, V) views (multi-view tracks first), at most
+    max_points per star (random subset, fixed seed).
+    """
+    rng = np.random.default_rng(seed)
+    by_ref: dict[int, list] = {}
+    for (i, j), item in sorted(observations.items()):
+        by_ref.setdefault(i, []).append((j, *item))
+    stars = []
+    for ref, items in by_ref.items():
+        pts = items[0][1]
+        obs = np.stack([it[2] for it in items])  # (V, N, 2)
+        mask = np.stack([it[3] for it in items])  # (V, N)
+        keep = np.flatnonzero(mask.sum(0) >= min(2, len(items)))
+        if keep.size > max_points:
+            keep = np.sort(rng.choice(keep, max_points, replace=False))
+        if keep.size < MIN_POINTS_PER_STAR:
+            continue
+        stars.append(Star(ref, tuple(it[0] for it in items), pts[keep], obs[:, keep],
+                          mask[:, keep], np.stack([it[4] for it in items])))
+    return stars
+
+
+class _Batch(NamedTuple):
+    """Stars padded to S x V x N (masks zero on padding)."""
+
+    pts: np.ndarray  # (S, N, 2)
+    obs: np.ndarray  # (S, V, N, 2)
+    mask: np.ndarray  # (S, V, N) bool
+    R0: np.ndarray  # (S, V, 3, 3) initial rotations (ref -> view)
+    t0: np.ndarray  # (S, V, 3) initial translations, |t0[:, 0]| = 1
+    basis: np.ndarray  # (S, 2, 3) tangent basis of t0[:, 0]
+    free: np.ndarray  # (S, V, 6) bool: which pose parameters exist
+
+
+def _rodrigues(r, xp=np):
+    """(..., 3) rotation vectors -> (..., 3, 3) rotations (numpy or jax.numpy via ``xp``).
+
+    Written in theta^2 with a series below 1e-8 so that it is exact and differentiable at 0,
+    where every bundle-adjustment update starts.
+    """
+    th2 = xp.sum(r * r, axis=-1)[..., None, None]
+    small = th2 < 1e-8
+    th = xp.sqrt(xp.where(small, 1.0, th2))
+    a = xp.where(small, 1.0 - th2 / 6.0, xp.sin(th) / th)
+    b = xp.where(small, 0.5 - th2 / 24.0, (1.0 - xp.cos(th)) / xp.where(small, 1.0, th2))
+    z = xp.zeros_like(r[..., 0])
+    k = xp.stack([xp.stack([z, -r[..., 2], r[..., 1]], -1),
+                  xp.stack([r[..., 2], z, -r[..., 0]], -1),
+                  xp.stack([-r[..., 1], r[..., 0], z], -1)], -2)
+    return xp.eye(3) + a * k + b * (k @ k)
+
+
+def _star_poses(q, R0, t0, basis, xp=np):
+    """Pose parameters q (V, 6) of one star -> rotations (V, 3, 3), translations (V, 3).
+
+    q[v, :3] rotates on the left of R0[v]; q[v, 3:] moves t0[v]. View 0 keeps a unit translation
+    moved in its tangent plane (q[0, 3:5]; q[0, 5] unused): that is the star's scale gauge.
+    """
+    R = _rodrigues(q[:, :3], xp) @ R0
+    first = t0[0] + q[0, 3:5] @ basis
+    first = first / xp.linalg.norm(first)
+    t = xp.concatenate([first[None], t0[1:] + q[1:, 3:]], axis=0)
+    return R, t
+
+
+def _project_star(f, pp, pts, obs, mask, R, t, xp=np, gn_steps: int = INV_DEPTH_GN_STEPS):
+    """Per-point inverse depth (variable projection) and reprojection residuals of one star.
+
+    pts (N, 2), obs (V, N, 2), mask (V, N), R (V, 3, 3), t (V, 3) -> (rho (N,) inverse depth
+    along each reference ray, residuals (V, N, 2) px, 0 off mask). With X = ray / rho the view
+    point is proportional to R ray + rho t, so each projection is linear in rho up to the
+    division: a linear least-squares start plus a few Gauss-Newton steps gives the
+    reprojection-optimal rho in closed form, which removes the N point parameters from the
+    outer solver. Works for numpy and jax.numpy (``xp``).
+    """
+    c = xp.asarray(pp)
+    ray = xp.concatenate([(pts - c) / f, xp.ones(pts.shape[:-1] + (1,))], -1)  # (N, 3)
+    a = xp.einsum("vij,nj->vni", R, ray)  # (V, N, 3) ray direction in each view
+    tt = t[:, None, :]  # (V, 1, 3)
+    nrm = (obs - c) / f  # (V, N, 2) normalised observed coordinates
+    m = mask[..., None]
+    A = nrm * tt[..., 2:3] - tt[..., :2]
+    B = a[..., :2] - nrm * a[..., 2:3]
+    rho = xp.sum(xp.where(m, A * B, 0.0), (0, 2)) / xp.maximum(
+        xp.sum(xp.where(m, A * A, 0.0), (0, 2)), 1e-20)
+    rho = xp.maximum(rho, RHO_MIN)
+
+    def residual(rho):
+        q = a + rho[None, :, None] * tt  # (V, N, 3)
+        z = q[..., 2:3]
+        z = xp.where(xp.abs(z) < 1e-9, 1e-9, z)
+        return q, z, f * q[..., :2] / z + c - obs
+
+    for _ in range(gn_steps):
+        q, z, r = residual(rho)
+        J = f * (tt[..., :2] * z - q[..., :2] * tt[..., 2:3]) / z ** 2  # d residual / d rho
+        step = xp.sum(xp.where(m, J * r, 0.0), (0, 2)) / xp.maximum(
+            xp.sum(xp.where(m, J * J, 0.0), (0, 2)), 1e-20)
+        rho = xp.maximum(rho - step, RHO_MIN)
+    return rho, xp.where(m, residual(rho)[2], 0.0)
+
+
+def _init_star(star: Star, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Initial (R (V, 3, 3), t (V, 3), usable views (V,) bool) of a star at intrinsics K.
+
+    Each view's pose comes from its own essential matrix (unit t); the translations of views
+    1..V-1 are then scaled to view 0's gauge by the median ratio of their two-view inverse depths
+    on shared points.
+    """
+    V = len(star.views)
+    Rs, ts, ok = np.tile(np.eye(3), (V, 1, 1)), np.tile([0.0, 0.0, 1.0], (V, 1)), np.zeros(V, bool)
+    for v in range(V):
+        mk = star.mask[v]
+        if mk.sum() < MIN_POINTS_PER_STAR:
+            continue
+        try:
+            Rs[v], ts[v], _ = _essential_pose(star.pts[mk], star.obs[v][mk], K)
+            ok[v] = True
+        except InputError:
+            continue
+    if not ok[0]:
+        return Rs, ts, np.zeros(V, bool)
+    pp = (K[0, 2], K[1, 2])
+    rhos = [_project_star(K[0, 0], pp, star.pts, star.obs[v:v + 1], star.mask[v:v + 1],
+                          Rs[v:v + 1], ts[v:v + 1])[0] for v in range(V)]
+    for v in range(1, V):
+        both = star.mask[0] & star.mask[v]
+        if not ok[v] or both.sum() < MIN_POINTS_PER_STAR:
+            ok[v] = False
+            continue
+        ts[v] *= float(np.median(rhos[v][both] / rhos[0][both]))
+    return Rs, ts, ok
+
+
+def _make_batch(stars: Sequence[Star], K: np.ndarray) -> tuple[_Batch, list[int]]:
+    """Pad stars (views that failed to initialise are masked out) -> (batch, kept star indices)."""
+    inits = [(k, (s, *_init_star(s, K))) for k, s in enumerate(stars)]
+    inits = [(k, it) for k, it in inits if it[3][0]]
+    if not inits:
+        raise InputError("bundle adjustment: no frame pair could be initialised")
+    S = len(inits)
+    V = max(len(it[0].views) for _, it in inits)
+    N = max(len(it[0].pts) for _, it in inits)
+    pts, obs = np.zeros((S, N, 2)), np.zeros((S, V, N, 2))
+    mask, free = np.zeros((S, V, N), bool), np.zeros((S, V, 6), bool)
+    R0, t0 = np.tile(np.eye(3), (S, V, 1, 1)), np.tile([0.0, 0.0, 1.0], (S, V, 1))
+    basis = np.zeros((S, 2, 3))
+    for s, (_, (star, Rs, ts, ok)) in enumerate(inits):
+        v_n, n_n = star.obs.shape[:2]
+        pts[s, :n_n], obs[s, :v_n, :n_n] = star.pts, star.obs
+        mask[s, :v_n, :n_n] = star.mask & ok[:, None]
+        R0[s, :v_n], t0[s, :v_n] = Rs, ts
+        free[s, :v_n] = ok[:, None]
+        free[s, 0, 5] = False  # view 0: unit translation, 2 tangent parameters
+        basis[s] = _tangent_basis(ts[0])
+    return _Batch(pts, obs, mask, R0, t0, basis, free), [k for k, _ in inits]
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """Result of :func:`bundle_adjust_stars` (lists follow the kept stars)."""
+
+    focal: float
+    star_index: tuple[int, ...]  # indices (into the input stars) that were adjusted
+    rotations: list  # per star (V, 3, 3) ref -> view
+    translations: list  # per star (V, 3); view 0 has unit norm (the star's gauge)
+    inv_depth: list  # per star (N,) inverse depth of each point along its reference ray
+    rms_px: float  # RMS reprojection residual over the used observations
+    n_obs: int  # observations used after outlier trimming
+
+
+def _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp):
+    """One star's residuals (V, N, 2) as a function of log f and its pose parameters (V, 6)."""
+    R, t = _star_poses(q, R0, t0, basis, jnp)
+    return _project_star(jnp.exp(log_f), pp, pts, obs, mask, R, t, jnp)[1]
+
+
+def _soft_l1(r2, c):
+    """scipy's soft-L1 loss of squared residuals r2 at scale c: 2 c^2 (sqrt(1 + r2 / c^2) - 1)."""
+    return 2.0 * c * c * (jnp.sqrt(1.0 + r2 / (c * c)) - 1.0)
+
+
+def _star_cost(log_f, q, pts, obs, mask, R0, t0, basis, pp, c):
+    r = _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp)
+    return jnp.sum(_soft_l1(jnp.sum(r * r, -1), c))
+
+
+def _star_normal_equations(log_f, q, pts, obs, mask, R0, t0, basis, pp, c):
+    """IRLS Gauss-Newton blocks of one star over [log f, q (V*6)]: (H (1+6V, 1+6V), g, cost).
+
+    Soft-L1 as iteratively reweighted least squares: each observation (2 residuals) gets the
+    weight rho'(|r|^2) = 1 / sqrt(1 + |r|^2 / c^2).
+    """
+    r = _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp)  # (V, N, 2)
+    d_f, d_q = jax.jacfwd(_star_residuals_jax, argnums=(0, 1))(log_f, q, pts, obs, mask, R0, t0,
+                                                               basis, pp)
+    J = jnp.concatenate([d_f.reshape(-1, 1), d_q.reshape(r.size, -1)], axis=1)  # (V N 2, 1+6V)
+    r2 = jnp.sum(r * r, -1)
+    w = jnp.repeat((1.0 / jnp.sqrt(1.0 + r2 / (c * c))).reshape(-1), 2)  # (V N 2,)
+    Jw = J * w[:, None]
+    return J.T @ Jw, Jw.T @ r.reshape(-1), jnp.sum(_soft_l1(r2, c))
+
+
+_AXES = (None, 0, 0, 0, 0, 0, 0, 0, None, None)
+_batched_normal_equations = jax.jit(jax.vmap(_star_normal_equations, in_axes=_AXES))
+_batched_cost = jax.jit(lambda *a: jnp.sum(jax.vmap(_star_cost, in_axes=_AXES)(*a)))
+_batched_residuals = jax.jit(jax.vmap(_star_residuals_jax, in_axes=_AXES[:-1]))
+
+
+def _levenberg_marquardt(batch: _Batch, mask, pp, log_f, q, fix_focal: bool, log_f_bounds,
+                         loss_scale: float, max_iters: int):
+    """Robust LM over log f (unless fixed) and the free pose parameters of all stars.
+
+    The normal equations have an arrow shape (f couples every star; stars are independent
+    otherwise) and only ~1 + 6 V S unknowns, so they are assembled densely from per-star blocks
+    computed in JAX (float64, exact forward-mode Jacobians through the closed-form depths) and
+    solved with numpy. Returns (log_f, q).
+    """
+    S, V, _ = batch.mask.shape
+    free = batch.free.reshape(S, V * 6)
+    n_f = 0 if fix_focal else 1
+    offsets = n_f + np.r_[0, np.cumsum(free.sum(1))[:-1]]
+    n_x = n_f + int(free.sum())
+    consts = [jnp.asarray(a, jnp.float64) for a in (batch.pts, batch.obs, mask, batch.R0,
+                                                    batch.t0, batch.basis)]
+    ppj, c = jnp.asarray(pp, jnp.float64), jnp.asarray(loss_scale, jnp.float64)
+
+    def call(fn, log_f, q):
+        return fn(jnp.asarray(log_f, jnp.float64), jnp.asarray(q), *consts, ppj, c)
+
+    def assemble(Hs, gs):
+        H, g = np.zeros((n_x, n_x)), np.zeros(n_x)
+        for s in range(S):
+            idx = offsets[s] + np.arange(int(free[s].sum()))
+            sel = np.flatnonzero(free[s]) + 1  # block column of each free parameter
+            H[np.ix_(idx, idx)] += Hs[s][np.ix_(sel, sel)]
+            g[idx] += gs[s][sel]
+            if n_f:
+                H[0, 0] += Hs[s][0, 0]
+                H[0, idx] += Hs[s][0, sel]
+                H[idx, 0] += Hs[s][sel, 0]
+                g[0] += gs[s][0]
+        return H, g
+
+    def step(log_f, q, dx):
+        q2 = q.reshape(S, V * 6).copy()
+        for s in range(S):
+            q2[s, free[s]] += dx[offsets[s]:offsets[s] + int(free[s].sum())]
+        lf = log_f if not n_f else float(np.clip(log_f + dx[0], *log_f_bounds))
+        return lf, q2.reshape(q.shape)
+
+    lam = LM_LAMBDA0
+    for _ in range(max_iters):
+        Hs, gs, costs = (np.asarray(a) for a in call(_batched_normal_equations, log_f, q))
+        cost = float(costs.sum())
+        H, g = assemble(Hs, gs)
+        diag = np.maximum(np.diag(H), 1e-12)
+        improved = False
+        while lam < LM_LAMBDA_MAX:
+            dx = np.linalg.solve(H + lam * np.diag(diag), -g)
+            lf2, q2 = step(log_f, q, dx)
+            new = float(call(_batched_cost, lf2, q2))
+            if np.isfinite(new) and new < cost:
+                improved = True
+                break
+            lam *= 4.0
+        if not improved:
+            break
+        log_f, q, lam = lf2, q2, max(lam / 3.0, 1e-9)
+        if cost - new < BA_FTOL * cost or np.max(np.abs(dx)) < BA_FTOL:
+            break
+    return log_f, q
+
+
+def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height: int, *,
+                        fix_focal: bool = False, loss_scale: float = REFINE_LOSS_SCALE_PX,
+                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        focal_range_w: tuple[float, float] = FOCAL_RANGE_W) -> BundleResult:
+    """Bundle adjustment of f (unless fixed) and every star's view poses on reprojection errors.
+
+    Point depths are eliminated in closed form (variable projection, :func:`_project_star`), so
+    the solver sees 1 + ~6 V parameters per star. Robust soft-L1 loss (scale loss_scale px);
+    after a first solve, observations with a residual above outlier_px are dropped (the
+    closed-form depths are not robust) and the problem is solved again from there.
+    """
+    pp = principal_point(width, height)
+    batch, kept = _make_batch(stars, intrinsics(focal0, width, height))
+    bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
+    log_f = float(np.clip(math.log(focal0), *bounds))
+    q = np.zeros(batch.free.shape)
+    mask = batch.mask
+    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
+        for trim in (False, True):
+            if trim:  # drop gross outliers of the first solve, then solve again from there
+                r = np.asarray(_batched_residuals(
+                    jnp.asarray(log_f, jnp.float64), jnp.asarray(q), jnp.asarray(batch.pts),
+                    jnp.asarray(batch.obs), jnp.asarray(mask), jnp.asarray(batch.R0),
+                    jnp.asarray(batch.t0), jnp.asarray(batch.basis), jnp.asarray(pp, jnp.float64)))
+                mask = mask & (np.linalg.norm(r, axis=-1) < outlier_px)
+            log_f, q = _levenberg_marquardt(batch, mask, pp, log_f, q, fix_focal, bounds,
+                                            loss_scale, max_iters)
+    f = focal0 if fix_focal else math.exp(log_f)
+    rots, trans, rhos, sq = [], [], [], 0.0
+    for s, k in enumerate(kept):
+        v_n, n_n = stars[k].obs.shape[:2]
+        R, t = _star_poses(q[s], batch.R0[s], batch.t0[s], batch.basis[s])
+        rho, r = _project_star(f, pp, batch.pts[s], batch.obs[s], mask[s], R, t)
+        sq += float((r ** 2).sum())
+        rots.append(R[:v_n])
+        trans.append(t[:v_n])
+        rhos.append(rho[:n_n])
+    n_obs = int(mask.sum())
+    return BundleResult(f, tuple(kept), rots, trans, rhos, math.sqrt(sq / max(n_obs, 1) / 2), n_obs)
+
+
 # --- focal estimation ------------------------------------------------------------------------
 
 
@@ -337,73 +700,70 @@ def auto_pairs(n_frames: int, gaps: Sequence[int] = AUTO_PAIR_GAPS,
 class FocalEstimate:
     """Result of :func:`estimate_focal` (focal in pixels at the frames' resolution)."""
 
-    focal: float  # refined (joint Sampson least squares); == focal_mc when refine=False
-    focal_mc: float  # robust Mendonca-Cipolla estimate (the refinement's start)
+    focal: float  # bundle-adjusted; == focal_mc when refine=False
+    focal_mc: float  # robust Mendonca-Cipolla estimate (the bundle adjustment's start)
     width: int
     height: int
     pairs: tuple[tuple[int, int], ...]  # pairs used
     per_pair_focal: np.ndarray  # (P,) each used pair's own Mendonca-Cipolla argmin (diagnostic)
     rejected: dict = field(default_factory=dict)  # pair -> reason
-    rms_px: float = float("nan")  # final RMS Sampson residual (px) of the refinement
-    rotations: np.ndarray | None = None  # (P, 3, 3) refined relative rotations of the used pairs
-    translations: np.ndarray | None = None  # (P, 3) unit translations
+    bundle: BundleResult | None = None
+    stars: tuple[Star, ...] = ()
 
     @property
     def K(self) -> np.ndarray:
         return intrinsics(self.focal, self.width, self.height)
 
+    @property
+    def rms_px(self) -> float:
+        return self.bundle.rms_px if self.bundle is not None else float("nan")
 
-def _initial_poses(corrs, focal: float, width: int, height: int):
-    """Relative pose of each pair at focal (5-point + recoverPose): (P, 3, 3), (P, 3)."""
-    K = intrinsics(focal, width, height)
-    rots, ts = [], []
-    for a, b in corrs:
-        R, t, _ = _essential_pose(a, b, K)
-        rots.append(R)
-        ts.append(t)
-    return np.stack(rots), np.stack(ts)
+    def relative_poses(self) -> dict:
+        """{(ref, view): (4, 4) T_view_ref with unit translation} from the bundle adjustment."""
+        out = {}
+        if self.bundle is None:
+            return out
+        for k, R, t in zip(self.bundle.star_index, self.bundle.rotations, self.bundle.translations):
+            star = self.stars[k]
+            for v, j in enumerate(star.views):
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R[v], t[v] / np.linalg.norm(t[v])
+                out[(star.ref, j)] = T
+    
+        return out
 
 
-def focal_from_correspondences(corrs: Sequence[tuple[np.ndarray, np.ndarray]],
-                               Fs: np.ndarray | None, width: int, height: int, *,
-                               refine: bool = True, seed: int = epipolar.RNG_SEED,
-                               ) -> tuple[float, float, np.ndarray, RefineResult | None]:
-    """Focal from P pairs of inlier correspondences ((N_p, 2), (N_p, 2)) and their F (P, 3, 3).
-
-    Fs None: fitted here (USAC on the given points). Returns (focal, focal_mc, per-pair MC
-    argmin, refinement result or None).
-    """
-    if Fs is None:
-        Fs = np.stack([epipolar.fit_fundamental(a, b, seed=seed)[0] for a, b in corrs])
+def focal_from_stars(stars: Sequence[Star], width: int, height: int, *, refine: bool = True,
+                     ) -> tuple[float, float, np.ndarray, BundleResult | None]:
+    """Focal of one camera from stars: Mendonca-Cipolla on every pair's F, then (refine) the
+    star bundle adjustment from there. Returns (focal, focal_mc, per-pair MC argmin, bundle)."""
+    if not stars:
+        raise InputError("focal estimation: no usable frame pairs")
+    Fs = np.concatenate([s.Fs for s in stars])
     f_mc, per_pair = focal_from_fundamentals(Fs, width, height)
     if not refine:
         return f_mc, f_mc, per_pair, None
-    rng = np.random.default_rng(seed)
-    sub = []
-    for a, b in corrs:
-        idx = rng.choice(len(a), min(len(a), REFINE_POINTS_PER_PAIR), replace=False)
-        sub.append((a[idx], b[idx]))
-    rots, ts = _initial_poses(sub, f_mc, width, height)
-    ref = refine_focal_and_poses(sub, f_mc, width, height, rots, ts)
-    return ref.focal, f_mc, per_pair, ref
+    ba = bundle_adjust_stars(stars, f_mc, width, height)
+    return ba.focal, f_mc, per_pair, ba
 
 
 def estimate_focal(frames: Sequence[np.ndarray], pairs: Sequence[tuple[int, int]] | None = None, *,
                    preset: str = flowmod.DEFAULT_PRESET, refine: bool = True,
                    min_median_flow_640: float = MIN_MEDIAN_FLOW_640,
+                   max_points_per_star: int = STAR_POINTS,
                    seed: int = epipolar.RNG_SEED) -> FocalEstimate:
     """Self-calibrate one focal length (px) from frame pairs of a video.
 
-    frames: RGB (H, W, 3) uint8 images (same size); pairs: (i, j) indices into frames, default
-    :func:`auto_pairs`. Pairs without parallax / inliers are rejected (reasons in the result);
-    raises InputError when none is left.
+    frames: RGB (H, W, 3) uint8 images of one size; pairs: (i, j) indices into frames, default
+    :func:`auto_pairs`. Pairs sharing a first index form a star (multi-view tracks). Pairs without
+    parallax or inliers are rejected (reasons in the result); InputError when none is left.
     """
     if len(frames) < 2:
         raise InputError(f"frames: need at least 2 images to estimate a focal length, got {len(frames)}")
     height, width = np.asarray(frames[0]).shape[:2]
     pairs = auto_pairs(len(frames)) if pairs is None else [tuple(map(int, p)) for p in pairs]
     dis = flowmod.make_dis(preset)
-    used, corrs, Fs, rejected = [], [], [], {}
+    observations, rejected = {}, {}
     for i, j in pairs:
         if not (0 <= i < len(frames) and 0 <= j < len(frames)) or i == j:
             raise InputError(f"pairs: ({i}, {j}) is not a pair of distinct indices below {len(frames)}")
@@ -416,17 +776,15 @@ def estimate_focal(frames: Sequence[np.ndarray], pairs: Sequence[tuple[int, int]
         if why is not None:
             rejected[(i, j)] = why
             continue
-        used.append((i, j))
-        corrs.append(geo.inlier_pts)
-        Fs.append(geo.fundamental.F)
-    if not used:
+        # keep only the grid observations: the dense flows of ~100 pairs would not fit in memory
+        observations[(i, j)] = (*pair_observations(geo), geo.fundamental.F)
+    if not observations:
         detail = "; ".join(f"{p}: {r}" for p, r in list(rejected.items())[:4])
         raise InputError(f"estimate_focal: no frame pair has enough parallax and inliers ({detail})")
-    f, f_mc, per_pair, ref = focal_from_correspondences(corrs, np.stack(Fs), width, height,
-                                                        refine=refine, seed=seed)
-    return FocalEstimate(f, f_mc, width, height, tuple(used), per_pair, rejected,
-                         ref.rms_px if ref else float("nan"),
-                         ref.rotations if ref else None, ref.translations if ref else None)
+    stars = build_stars(observations, max_points_per_star, seed)
+    f, f_mc, per_pair, ba = focal_from_stars(stars, width, height, refine=refine)
+    used = tuple(p for p in sorted(observations))
+    return FocalEstimate(f, f_mc, width, height, used, per_pair, rejected, ba, tuple(stars))
 
 
 # --- relative pose ---------------------------------------------------------------------------
@@ -554,8 +912,9 @@ def initialize_two_view(rgb0: np.ndarray, rgb1: np.ndarray, K: np.ndarray | None
     estimated = K is None and focal is None
     if K is None:
         if focal is None:
-            focal, *_ = focal_from_correspondences([(pts0, pts1)], geo.fundamental.F[None],
-                                                   width, height, seed=seed)
+            stars = build_stars({(0, 1): (*pair_observations(geo), geo.fundamental.F)},
+                                seed=seed)
+            focal, *_ = focal_from_stars(stars, width, height)
         K = intrinsics(float(focal), width, height)
     K = np.asarray(K, np.float64)
     T, _ = relative_pose(pts0, pts1, K, seed=seed)

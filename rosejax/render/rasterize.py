@@ -26,7 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from rosejax.constants import ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, TILE_GROUP, TILE_SIZE, TRANSMITTANCE_MIN
+from rosejax.constants import (ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, PARALLEL_STREAMS, TILE_GROUP, TILE_SIZE,
+                               TRANSMITTANCE_MIN)
 
 
 class TileBins(eqx.Module):
@@ -181,6 +182,12 @@ def _tile_groups(bins: TileBins) -> Int[Array, "Q G"]:
     return jnp.concatenate([order, pad]).reshape(n_groups, TILE_GROUP)
 
 
+def _streams(groups: Int[Array, "Q G"]) -> list[Int[Array, "q G"]]:
+    """Split the groups into PARALLEL_STREAMS interleaved sets of similar total work."""
+    k = min(PARALLEL_STREAMS, groups.shape[0])
+    return [groups[i::k] for i in range(k)]
+
+
 def _padded(bins: TileBins) -> TileBins:
     """The bins with one extra, empty tile at index n_tiles (the padding of the last group)."""
     z = jnp.zeros(1, jnp.int32)
@@ -290,7 +297,11 @@ def _composite_fwd_impl(means2d, conics, opac, values, bins, width, height):
         _, _, t_act, acc = jax.lax.while_loop(cond, body, init)
         return acc, t_act
 
-    acc_g, t_g = jax.lax.map(group, groups)  # (Q, G, P, Ch), (Q, G, P)
+    # independent loops over disjoint sets of groups: XLA's CPU runtime runs them concurrently
+    parts = [jax.lax.map(group, gs) for gs in _streams(groups)]
+    acc_g = jnp.concatenate([a for a, _ in parts])  # (Q, G, P, Ch)
+    t_g = jnp.concatenate([t for _, t in parts])  # (Q, G, P)
+    groups = jnp.concatenate(_streams(groups))
     n_tiles = bins.tile_count.shape[0]  # includes the padding tile
     flat = groups.reshape(-1)
     acc = jnp.zeros((n_tiles, n_pix, ch), jnp.float32).at[flat].set(acc_g.reshape(-1, n_pix, ch))[:-1]
@@ -362,7 +373,8 @@ def _composite_bwd(width, height, res, cts):
 
     zeros = (jnp.zeros((n, 2), jnp.float32), jnp.zeros((n, 3), jnp.float32), jnp.zeros((n,), jnp.float32),
              jnp.zeros((n, ch), jnp.float32))
-    (gm, gc, go, gv), _ = jax.lax.scan(group, zeros, groups)
+    sums = [jax.lax.scan(group, zeros, gs)[0] for gs in _streams(groups)]  # run concurrently
+    gm, gc, go, gv = (sum(parts) for parts in zip(*sums))
     return gm, gc, go, gv, None  # the integer bins get no cotangent
 
 
