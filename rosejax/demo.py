@@ -3,7 +3,7 @@
     python -m rosejax.demo [--out DIR] [--iters N] [--size WxH]
 
 It generates the `demo` preset (a textured room, a hand-held camera path, a person-sized walker;
-ray cast, with exact ground truth), seeds Gaussians from the ground-truth depth of five
+ray cast, with exact ground truth), seeds Gaussians from the ground-truth depth of four
 keyframes off the walker's mask, optimises every Gaussian field with Adam through the
 differentiable renderer (L1 colour + L1 depth, walker pixels excluded), renders the map at all
 48 ground-truth poses and reports PSNR on the static pixels of the frames it never trained on.
@@ -25,82 +25,15 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from rosejax.errors import InputError, cli_main
 from rosejax.eval import psnr
+from rosejax.mapping import fit, seed_from_depth
 from rosejax.ply import write_gaussians_ply
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
-from rosejax.types import Camera, Gaussians
 
 KEYFRAME_STRIDE = 12  # every 12th frame seeds and supervises the map
 SEED_PIXEL_STRIDE = 3  # one Gaussian per 3x3 pixels of a keyframe
-DEPTH_WEIGHT = 0.2
-LEARNING_RATES = dict(means=2e-4, log_scales=5e-3, quats=1e-3, opacity_logits=5e-2, colors=5e-3, features=1e-3)
-
-
-def seed_gaussians(rgb, depth, mask, c2w, K, stride: int) -> Gaussians:
-    """One isotropic Gaussian per stride x stride block of static pixels, on the depth surface."""
-    pts, cols, sizes = [], [], []
-    for img, dep, msk, pose in zip(rgb, depth, mask, c2w):
-        v, u = np.mgrid[stride // 2 : img.shape[0] : stride, stride // 2 : img.shape[1] : stride]
-        keep = ~msk[v, u] & (dep[v, u] > 0)
-        u, v = u[keep], v[keep]
-        z = dep[v, u]
-        cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
-        pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
-        cols.append(img[v, u] / 255.0)
-        sizes.append(z / K[0, 0] * stride * 0.6)  # about the footprint of one block
-    pts, cols, sizes = map(np.concatenate, (pts, cols, sizes))
-    n = len(pts)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    return Gaussians(
-        means=f32(pts),
-        log_scales=f32(np.repeat(np.log(sizes)[:, None], 3, 1)),
-        quats=f32(np.tile([1.0, 0, 0, 0], (n, 1))),
-        opacity_logits=f32(np.full(n, 2.0)),
-        colors=f32(cols),
-        features=f32(np.zeros((n, 1))),
-    )
-
-
-def _loss(g: Gaussians, w2c, rgb, depth, static, camera: Camera, capacity: int):
-    out = render_with_capacity(g, w2c, camera, capacity=capacity)
-    m = static[..., None]
-    l_color = jnp.sum(jnp.abs(out.color - rgb) * m) / (3 * jnp.sum(m))
-    l_depth = jnp.sum(jnp.abs(out.depth - depth) * static) / jnp.sum(static)
-    return l_color + DEPTH_WEIGHT * l_depth, out.overflow
-
-
-def fit(g: Gaussians, views, camera: Camera, iters: int, log) -> Gaussians:
-    """Adam on every Gaussian field, cycling through the keyframe views."""
-    labels = Gaussians(*LEARNING_RATES.keys())
-    opt = optax.multi_transform({k: optax.adam(lr) for k, lr in LEARNING_RATES.items()}, labels)
-    state = opt.init(g)
-    cap = capacity_for(2 * max(int(required_capacity(g, v[0], camera)) for v in views))
-
-    def make_step(capacity):
-        @jax.jit
-        def step(g, state, w2c, rgb, depth, static):
-            (loss, overflow), grads = jax.value_and_grad(_loss, has_aux=True)(
-                g, w2c, rgb, depth, static, camera, capacity)
-            updates, state = opt.update(grads, state, g)
-            return optax.apply_updates(g, updates), state, loss, overflow
-        return step
-
-    step = make_step(cap)
-    t0 = time.perf_counter()
-    for it in range(iters):
-        w2c, rgb, depth, static = views[it % len(views)]
-        new_g, new_state, loss, overflow = step(g, state, w2c, rgb, depth, static)
-        if bool(overflow):  # the map grew past the buffer: double it (one re-compile), retry
-            cap *= 2
-            step = make_step(cap)
-            continue
-        g, state = new_g, new_state
-        if it % 20 == 0 or it == iters - 1:
-            log(f"  iter {it:4d}  loss {float(loss):.4f}  ({time.perf_counter() - t0:.1f} s)")
-    return g
 
 
 def _parse_size(text):
@@ -132,7 +65,7 @@ def main(argv=None) -> int:
         f"({time.perf_counter() - t0:.1f} s)")
     camera = seq.camera()
     keys = list(range(0, seq.frames, KEYFRAME_STRIDE))
-    g = seed_gaussians(seq.rgb[keys], seq.depth[keys], seq.masks[keys], seq.c2w[keys], seq.K, SEED_PIXEL_STRIDE)
+    g = seed_from_depth(seq.rgb[keys], seq.depth[keys], seq.masks[keys], seq.c2w[keys], seq.K, SEED_PIXEL_STRIDE)
     log(f"seeded {g.count} Gaussians from keyframes {keys}")
     views = [(jnp.asarray(seq.w2c[k], jnp.float32), jnp.asarray(seq.rgb[k] / 255.0, jnp.float32),
               jnp.asarray(seq.depth[k]), jnp.asarray(~seq.masks[k], jnp.float32)) for k in keys]

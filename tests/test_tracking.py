@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from rosejax.data.synthetic import generate
-from rosejax.demo import fit, seed_gaussians
+from rosejax.mapping import fit, seed_from_depth
 from rosejax.errors import InputError
 from rosejax.tracking import TrackingConfig, track
 
@@ -21,7 +21,7 @@ def test_tracking_recovers_the_pose_of_a_new_frame():
     s = generate("static", frames=9, size=(120, 90))
     cam = s.camera()
     keys = [0, 4, 8]
-    g = seed_gaussians(s.rgb[keys], s.depth[keys], s.masks[keys], s.c2w[keys], s.K, 2)
+    g = seed_from_depth(s.rgb[keys], s.depth[keys], s.masks[keys], s.c2w[keys], s.K, 2)
     views = [(jnp.asarray(s.w2c[k], jnp.float32), jnp.asarray(s.rgb[k] / 255.0, jnp.float32),
               jnp.asarray(s.depth[k]), jnp.ones((90, 120))) for k in keys]
     g = fit(g, views, cam, 60, lambda _: None)

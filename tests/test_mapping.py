@@ -1,0 +1,37 @@
+"""Seeding, densification and pruning decisions of the mapper."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.data.synthetic import generate
+from rosejax.mapping import MappingConfig, densify_mask, prune_mask, seed_from_depth, select
+from rosejax.render import render
+
+
+def test_seeded_map_lies_on_the_depth_and_skips_masked_pixels():
+    s = generate("walker", frames=2, size=(64, 48))
+    g = seed_from_depth(s.rgb[:1], s.depth[:1], s.masks[:1], s.c2w[:1], s.K, stride=2)
+    n_valid = int((~s.masks[0][1::2, 1::2]).sum())
+    assert g.count == n_valid  # one per 2x2 block, none on the walker
+    out = render(g, jnp.asarray(s.w2c[0], jnp.float32), s.camera())
+    alpha = np.asarray(out.alpha)
+    depth = np.asarray(out.depth) / np.maximum(alpha, 1e-6)
+    ok = (alpha > 0.9) & ~s.masks[0]
+    assert ok.mean() > 0.5
+    assert np.median(np.abs(depth[ok] - s.depth[0][ok]) / s.depth[0][ok]) < 0.02
+
+
+def test_densify_where_transparent_or_occluding_and_prune_transparent_or_huge():
+    alpha = np.array([[0.1, 0.95], [0.95, 0.95]])
+    rendered = np.array([[0.2, 2.0 * 0.95], [2.0 * 0.95, 2.0 * 0.95]])  # expected depth = alpha x 2 m
+    depth = np.array([[2.0, 1.0], [1.9, 2.0]])
+    invalid = np.array([[False, False], [False, True]])
+    # transparent pixel, a surface 1 m in front of the map, a consistent one, a masked one
+    np.testing.assert_array_equal(densify_mask(alpha, rendered, depth, invalid), [[True, True], [False, False]])
+    s = generate("static", frames=2, size=(32, 24))
+    g = seed_from_depth(s.rgb, s.depth, s.masks, s.c2w, s.K, stride=4)
+    g = g.__class__(g.means, g.log_scales.at[0].set(jnp.log(5.0)), g.quats, g.opacity_logits.at[1].set(-9.0),
+                    g.colors, g.features)
+    keep = prune_mask(g, list(s.c2w), MappingConfig())
+    assert not keep[0] and not keep[1] and keep[2:].all()
+    assert select(g, keep).count == g.count - 2
