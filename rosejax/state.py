@@ -1,0 +1,156 @@
+"""The SLAM state: an immutable pytree with static shapes.
+
+Gaussians live in fixed-capacity arrays with an ``active`` mask (inactive rows render nothing:
+their opacity is forced below the 1/255 floor). Capacity grows by doubling on the host, which
+costs one re-compile of the jitted step; nothing is ever dropped to make room. Keyframes live
+in a fixed-size ring buffer.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from rosejax.types import Camera, Gaussians
+
+#: opacity logit of inactive slots: sigmoid(-30) ~ 1e-13, far below the 1/255 alpha floor
+INACTIVE_LOGIT: float = -30.0
+
+
+class GaussianPool(eqx.Module):
+    gaussians: Gaussians  # capacity M rows
+    active: Bool[Array, " M"]
+
+    @property
+    def capacity(self) -> int:
+        return self.active.shape[0]
+
+    def renderable(self) -> Gaussians:
+        """The Gaussians with inactive rows made invisible (and gradient-free)."""
+        g = self.gaussians
+        logits = jnp.where(self.active, g.opacity_logits, INACTIVE_LOGIT)
+        return eqx.tree_at(lambda x: x.opacity_logits, g, logits)
+
+
+def empty_pool(capacity: int, feature_dim: int) -> GaussianPool:
+    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    g = Gaussians(z(capacity, 3), z(capacity, 3), jnp.tile(jnp.array([[1.0, 0, 0, 0]]), (capacity, 1)),
+                  jnp.full((capacity,), INACTIVE_LOGIT), z(capacity, 3), z(capacity, feature_dim))
+    return GaussianPool(g, jnp.zeros(capacity, bool))
+
+
+def grow(pool: GaussianPool, min_capacity: int) -> GaussianPool:
+    """Double the capacity until it holds ``min_capacity`` rows (host side; new rows inactive)."""
+    cap = max(pool.capacity, 1)
+    while cap < min_capacity:
+        cap *= 2
+    if cap == pool.capacity:
+        return pool
+    extra = empty_pool(cap - pool.capacity, pool.gaussians.features.shape[1])
+    cat = lambda a, b: jnp.concatenate([a, b])  # noqa: E731
+    return GaussianPool(jax.tree_util.tree_map(cat, pool.gaussians, extra.gaussians), cat(pool.active, extra.active))
+
+
+@jax.jit
+def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""]) -> GaussianPool:
+    """Write the first ``n_new`` rows of ``new`` into the first free slots (stable order)."""
+    free_rank = jnp.cumsum(~pool.active) - 1  # rank of each free slot
+    src = jnp.where(~pool.active & (free_rank < n_new), free_rank, -1)  # row of `new` per slot
+    take = src >= 0
+    idx = jnp.maximum(src, 0)
+    g = jax.tree_util.tree_map(
+        lambda old, add: jnp.where(take.reshape((-1,) + (1,) * (old.ndim - 1)), add[idx], old), pool.gaussians, new)
+    return GaussianPool(g, pool.active | take)
+
+
+def add_gaussians(pool: GaussianPool, new: Gaussians) -> GaussianPool:
+    """Add Gaussians, doubling the capacity first when the free slots do not suffice."""
+    n_new = new.count
+    if n_new == 0:
+        return pool
+    n_active = int(jnp.sum(pool.active))
+    pool = grow(pool, n_active + n_new)
+    # pad `new` to a power of two so that insertion compiles for few distinct shapes
+    pad = 1 << (n_new - 1).bit_length()
+    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.zeros((pad - n_new,) + x.shape[1:], x.dtype)]), new)
+    return _insert(pool, padded, jnp.int32(n_new))
+
+
+def remove_gaussians(pool: GaussianPool, remove: Bool[Array, " M"]) -> GaussianPool:
+    return GaussianPool(pool.gaussians, pool.active & ~remove)
+
+
+class KeyframeRing(eqx.Module):
+    """The last K keyframes. Slot ``head`` is written next; ``frame_ids`` is -1 for empty slots."""
+
+    images: Float[Array, "K H W 3"]
+    depths: Float[Array, "K H W"]  # pseudo-depth D~
+    confidences: Float[Array, "K H W"]  # its confidence W
+    masks: Bool[Array, "K H W"]  # motion mask, True = dynamic
+    w2c: Float[Array, "K 4 4"]
+    timestamps: Float[Array, " K"]
+    frame_ids: Int[Array, " K"]
+    head: Int[Array, ""]
+
+    @property
+    def size(self) -> int:
+        return self.frame_ids.shape[0]
+
+
+def empty_ring(size: int, width: int, height: int) -> KeyframeRing:
+    return KeyframeRing(
+        images=jnp.zeros((size, height, width, 3), jnp.float32),
+        depths=jnp.zeros((size, height, width), jnp.float32),
+        confidences=jnp.zeros((size, height, width), jnp.float32),
+        masks=jnp.zeros((size, height, width), bool),
+        w2c=jnp.tile(jnp.eye(4, dtype=jnp.float32), (size, 1, 1)),
+        timestamps=jnp.zeros(size, jnp.float32),
+        frame_ids=jnp.full(size, -1, jnp.int32),
+        head=jnp.int32(0),
+    )
+
+
+@jax.jit
+def push_keyframe(ring: KeyframeRing, image, depth, confidence, mask, w2c, timestamp, frame_id) -> KeyframeRing:
+    """Overwrite the oldest slot (pure; fits lax.scan)."""
+    h = ring.head
+    return KeyframeRing(
+        images=ring.images.at[h].set(image),
+        depths=ring.depths.at[h].set(depth),
+        confidences=ring.confidences.at[h].set(confidence),
+        masks=ring.masks.at[h].set(mask),
+        w2c=ring.w2c.at[h].set(w2c),
+        timestamps=ring.timestamps.at[h].set(timestamp),
+        frame_ids=ring.frame_ids.at[h].set(frame_id),
+        head=(h + 1) % ring.size,
+    )
+
+
+class SlamState(eqx.Module):
+    pool: GaussianPool
+    camera: Camera
+    w2c: Float[Array, "F 4 4"]  # every frame of the sequence (rows past n_frames unused)
+    affine: Float[Array, "F 2"]  # per-frame exposure (log gain, bias)
+    keyframes: KeyframeRing
+    n_frames: Int[Array, ""]
+
+
+def init_state(camera: Camera, n_frames: int, ring_size: int, feature_dim: int, capacity: int = 1 << 14) -> SlamState:
+    return SlamState(
+        pool=empty_pool(capacity, feature_dim),
+        camera=camera,
+        w2c=jnp.tile(jnp.eye(4, dtype=jnp.float32), (n_frames, 1, 1)),
+        affine=jnp.zeros((n_frames, 2), jnp.float32),
+        keyframes=empty_ring(ring_size, camera.width, camera.height),
+        n_frames=jnp.int32(0),
+    )
+
+
+def ring_order(ring: KeyframeRing) -> np.ndarray:
+    """Slot indices of the filled keyframes, oldest first (host helper)."""
+    ids = np.asarray(ring.frame_ids)
+    slots = [int(s) for s in np.argsort(ids, kind="stable") if ids[s] >= 0]
+    return np.asarray(slots, int)
