@@ -56,9 +56,9 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     if image.dtype != np.uint8:
         raise InputError(f"image: expected uint8, got {image.dtype}")
     if image.ndim == 2:
-        return image
+        return np.ascontiguousarray(image)  # DIS asserts continuous buffers (crops are views)
     if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     raise InputError(f"image: expected shape (H, W, 3) or (H, W), got {image.shape}")
 
 
@@ -105,7 +105,8 @@ def fb_error(flow_fw: np.ndarray, flow_bw: np.ndarray) -> np.ndarray:
     return np.where(inside, err, np.float32(np.inf))
 
 
-def fb_confidence(err: np.ndarray, threshold: float = FB_THRESHOLD_PX) -> tuple[np.ndarray, np.ndarray]:
+def fb_confidence(err: np.ndarray, threshold: float = FB_THRESHOLD_PX
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) fb error -> (valid (H, W) bool, confidence (H, W) float32 in [0, 1])."""
     valid = err < threshold
     conf = np.where(valid, np.exp(-np.square(np.where(valid, err, 0.0) / threshold)), 0.0)
@@ -117,7 +118,8 @@ def flow_with_check(image0: np.ndarray, image1: np.ndarray, preset: str = DEFAUL
                     dis: cv2.DISOpticalFlow | None = None) -> FlowResult:
     """Forward and backward DIS flow between two images plus the consistency check."""
     if not fb_threshold > 0:
-        raise InputError(f"fb_threshold: expected a positive number of pixels, got {fb_threshold!r}")
+        raise InputError(f"fb_threshold: expected a positive number of pixels, "
+                         f"got {fb_threshold!r}")
     dis = make_dis(preset) if dis is None else dis
     fw = dense_flow(image0, image1, dis=dis)
     bw = dense_flow(image1, image0, dis=dis)

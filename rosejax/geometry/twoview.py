@@ -4,20 +4,23 @@ No depth/pose network exists offline (MODELS.md), so the coarse initialisation o
 (CUT3R + PromptDA) is replaced by classic geometry on dense DIS flow:
 
 1. **Focal length** (:func:`estimate_focal`). Principal point at the image centre, square pixels,
-   zero skew, one focal f for the whole video. For each frame pair a RANSAC fundamental matrix F
-   is fitted to confident flow correspondences (:mod:`rosejax.geometry.epipolar`). With the right
-   f, ``E = K^T F K`` is an essential matrix: two equal singular values and one zero. The
-   Mendonca-Cipolla cost ``(s1 - s2) / s1`` of E is summed over pairs (each pair's curve capped, so
-   one bad F cannot dominate) on a log grid of f in [0.3, 3] x width and minimised with a bounded
-   Brent search. That estimate then seeds a joint nonlinear least squares over f and every pair's
-   relative pose (R, unit t) that minimises the Sampson residuals of all RANSAC inliers under
-   ``F(f, R, t) = K^-T [t]x R K^-1`` with a robust (soft-L1) loss: the calibrated two-view fit
-   uses each correspondence directly instead of a noisy 7-dof F, and pairs with informative
-   geometry constrain f most. Pairs are rejected when they have too few inliers or no parallax
-   (a homography explains the flow: pure rotation or a plane, where F does not fix f).
-2. **Relative pose** (:func:`relative_pose`): 5-point essential matrix (USAC) with the estimated K
-   on the inliers, ``cv2.recoverPose`` for the cheirality choice, then the same Sampson
-   refinement with f fixed.
+   zero skew, one focal f for the whole video. Frame pairs (i, i + gap) share reference frames:
+   all pairs of one reference form a *star* of direct-flow tracks (grid points of frame i seen in
+   frames i + gap). (a) For each pair a RANSAC fundamental matrix F is fitted to confident flow
+   correspondences (:mod:`rosejax.geometry.epipolar`); with the right f, ``E = K^T F K`` has two
+   equal singular values, so the Mendonca-Cipolla cost ``(s1 - s2) / s1`` summed over the wide
+   pairs (each capped, so one bad F cannot dominate) is minimised over a log grid of f in
+   [0.3, 3] x width and refined by a bounded Brent search. (b) That seeds a bundle adjustment
+   (:func:`bundle_adjust_stars`) of f and the poses of all frames on the reprojection errors of
+   all tracks, point depths eliminated in closed form, robust loss, exact Jacobians from JAX.
+   Frames shared between stars tie them into one trajectory: the multi-view constraints fix f
+   far better than the pairs' F (measured on TUM teddy, 640x480: Mendonca-Cipolla alone +4..+7 %,
+   the bundle adjustment within 1.5 %). Pairs are rejected when they have too few inliers or no
+   parallax (a homography explains the flow: pure rotation or a plane); pairs with little median
+   flow still join as extra views of a star whose reference has a wide pair.
+2. **Relative pose** (:func:`relative_pose`): 5-point essential matrix (USAC) and ``K^T F K`` as
+   two candidates, ``cv2.recoverPose`` for the cheirality choice, robust Sampson refinement on
+   each candidate's inliers, lower MSAC cost wins.
 3. **Dense depth** (:func:`triangulate_flow`, pure JAX): every pixel's flow correspondence is
    triangulated along the ray of view 0 (linear least squares on the two projection equations of
    view 1). Confidence ``W in [0, 1]`` (:func:`depth_confidence`) multiplies the forward-backward
@@ -36,8 +39,9 @@ camera-0 coordinates to camera-1 coordinates; flow ``[v, u] = (du, dv)`` from im
 The principal point of a W x H image is its centre ``((W - 1) / 2, (H - 1) / 2)`` in this
 pixel-centre convention.
 
-Host-side parts (flow, RANSAC, scipy least squares) are numpy/OpenCV; the dense triangulation and
-confidence are pure JAX (jit-compatible) so the SLAM core can re-triangulate with refined poses.
+Host-side parts (flow, RANSAC, the bundle adjustment's outer loop) are numpy/OpenCV/scipy; the
+bundle adjustment's residuals and Jacobians, the dense triangulation and its confidence are JAX
+(the latter two pure and jit-compatible, so the SLAM core can re-triangulate with refined poses).
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 import scipy.sparse
+import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float
 
 from rosejax.errors import InputError
@@ -66,13 +71,15 @@ FOCAL_RANGE_W: tuple[float, float] = (0.3, 3.0)
 FOCAL_GRID: int = 200
 #: cap on one pair's Mendonca-Cipolla cost: a badly conditioned F adds at most this to the sum
 MC_COST_CAP: float = 0.05
-#: Sampson residual scale (px) of the soft-L1 loss in the joint refinement (~ flow noise x 3)
+#: residual scale (px) of the soft-L1 loss of the pose refinement and the bundle adjustment
+#: (~ 3-5 x the DIS flow noise: inliers are weighted almost quadratically, outliers linearly)
 REFINE_LOSS_SCALE_PX: float = 1.0
-#: correspondences per pair used by the joint refinement (random subset of the RANSAC inliers)
-REFINE_POINTS_PER_PAIR: int = 600
 REFINE_MAX_NFEV: int = 200
 #: points per star in the bundle adjustment (random subset of the multi-view grid tracks)
 STAR_POINTS: int = 400
+#: bundle-adjustment shapes are padded to multiples of these (stars, points per star)
+STAR_BUCKET: int = 8
+POINT_BUCKET: int = 100
 #: a star (or one of its views) needs this many usable points to take part
 MIN_POINTS_PER_STAR: int = 30
 #: observations with a reprojection residual above this (px) are dropped before the final solve
@@ -99,14 +106,21 @@ MIN_HOMOGRAPHY_PARALLAX_640: float = 2.0
 MIN_INLIERS: int = 150
 #: flow confidence a correspondence needs to be sampled for RANSAC
 MIN_FLOW_CONFIDENCE: float = 0.3
-#: default frame gaps (at ~30 Hz) of the pairs that estimate_focal builds when given none
-AUTO_PAIR_GAPS: tuple[int, ...] = (5, 8, 12, 16)
-AUTO_PAIR_STRIDE: int = 5
+#: default pairs of estimate_focal: (i, i + gap) for every AUTO_PAIR_STRIDE-th frame i. Gaps are
+#: multiples of the stride, so the views of one star are the references of others and the bundle
+#: adjustment ties them into one trajectory per residue class; 4-16 frames at ~30 Hz span
+#: short (rotation-dominated, still informative about f) to wide baselines. Measured on TUM
+#: teddy (640x480, 60-100 frames): stride 2 keeps f within ~1.5 %, stride 4 drifts to 2-4 %
+AUTO_PAIR_GAPS: tuple[int, ...] = (4, 8, 16)
+AUTO_PAIR_STRIDE: int = 2
 
 # --- depth confidence ------------------------------------------------------------------------
 #: triangulation angle (degrees) at which the angle term reaches 1 - 1/e; depth error ~ flow
 #: error / angle, so 1 degree with ~0.2 px / 535 px flow noise is ~2 % relative depth error
 ANGLE_REF_DEG: float = 1.0
+#: forward-backward error scale (px) of the flow term of W (fb_confidence: exp(-(e / s)^2),
+#: 0 beyond s); see the measured coverage / accuracy trade-off in the issue note
+DEPTH_FB_THRESHOLD_PX: float = 2.0
 #: Sampson distance scale (px) of the epipolar term
 SAMPSON_SIGMA_PX: float = 1.0
 #: pixels with W at least this set the median-depth scale
@@ -191,7 +205,8 @@ def _tangent_basis(t: np.ndarray) -> np.ndarray:
     return np.stack([b1, np.cross(t, b1)])
 
 
-def fundamental_from_pose(K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def fundamental_from_pose(K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray
+                          ) -> np.ndarray:
     """F with x1^T F x0 = 0 for x1 = K1 (R X + t), x0 = K0 X: K1^-T [t]x R K0^-1."""
     return np.linalg.inv(K1).T @ _skew(t) @ R @ np.linalg.inv(K0)
 
@@ -210,71 +225,30 @@ def _signed_sampson(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray
     return num / np.sqrt(np.maximum(den, epipolar.SAMPSON_EPS))
 
 
-@dataclass(frozen=True)
-class RefineResult:
-    focal: float
-    rotations: np.ndarray  # (P, 3, 3)
-    translations: np.ndarray  # (P, 3) unit vectors
-    rms_px: float  # RMS Sampson residual over all used correspondences (px)
+def refine_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                loss_scale: float = REFINE_LOSS_SCALE_PX, max_nfev: int = REFINE_MAX_NFEV,
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust (soft-L1) least squares of a relative pose on Sampson residuals, K fixed.
 
-
-def refine_focal_and_poses(correspondences: Sequence[tuple[np.ndarray, np.ndarray]],
-                           focal0: float, width: int, height: int,
-                           rotations0: np.ndarray, translations0: np.ndarray, *,
-                           K: np.ndarray | None = None, loss_scale: float = REFINE_LOSS_SCALE_PX,
-                           max_nfev: int = REFINE_MAX_NFEV) -> RefineResult:
-    """Joint robust least squares over log f and each pair's (R, unit t) on Sampson residuals.
-
-    correspondences: P pairs of (N_p, 2) pixel points (image a, image b), inliers only;
-    rotations0 (P, 3, 3), translations0 (P, 3): initial relative poses x_b = R x_a + t.
-    K: fixed intrinsics (any (3, 3)); then only the poses are refined and focal0 is ignored.
-    Parameters: [log f] + per pair 3 (rotation-vector update) + 2 (t update in its tangent
-    plane); each pair's residuals depend on f and its own 5 parameters only, which the sparse
-    Jacobian pattern tells scipy (so finite differences cost a handful of evaluations).
+    pts0, pts1 (N, 2) pixels; (R, t) the start (x1 = R x0 + t). Parameters: a rotation-vector
+    update (3) and a unit-translation update in its tangent plane (2). Returns (R, unit t,
+    final robust cost).
     """
-    pp = principal_point(width, height)
-    fix_focal = K is not None
-    homs = [(np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]) for a, b in correspondences]
-    rots0 = [np.asarray(r, np.float64) for r in rotations0]
-    ts0 = [np.asarray(t, np.float64) / np.linalg.norm(t) for t in translations0]
-    bases = [_tangent_basis(t) for t in ts0]
-    n_f = 0 if fix_focal else 1
-    P = len(homs)
+    x0, x1 = np.c_[pts0, np.ones(len(pts0))], np.c_[pts1, np.ones(len(pts1))]
+    t = np.asarray(t, np.float64) / np.linalg.norm(t)
+    basis = _tangent_basis(t)
 
-    def unpack(x: np.ndarray):
-        f = float(K[0, 0]) if fix_focal else float(np.exp(x[0]))
-        poses = []
-        for p in range(P):
-            q = x[n_f + 5 * p: n_f + 5 * p + 5]
-            R = _rodrigues(q[:3]) @ rots0[p]
-            t = ts0[p] + q[3:] @ bases[p]
-            poses.append((R, t / np.linalg.norm(t)))
-        return f, poses
+    def pose(p):
+        t2 = t + p[3:] @ basis
+        return _rodrigues(p[:3]) @ R, t2 / np.linalg.norm(t2)
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        f, poses = unpack(x)
-        Kx = np.asarray(K, np.float64) if fix_focal else np.array(
-            [[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
-        return np.concatenate([_signed_sampson(fundamental_from_pose(Kx, Kx, R, t), x0, x1)
-                               for (x0, x1), (R, t) in zip(homs, poses)])
+    def residuals(p):
+        return _signed_sampson(fundamental_from_pose(K, K, *pose(p)), x0, x1)
 
-    counts = [len(h[0]) for h in homs]
-    sparsity = np.zeros((sum(counts), n_f + 5 * P), bool)
-    row = 0
-    for p, c in enumerate(counts):
-        sparsity[row:row + c, :n_f] = True
-        sparsity[row:row + c, n_f + 5 * p: n_f + 5 * p + 5] = True
-        row += c
-    x0 = np.zeros(n_f + 5 * P)
-    if not fix_focal:
-        x0[0] = math.log(focal0)
-    sol = scipy.optimize.least_squares(residuals, x0, jac_sparsity=sparsity, loss="soft_l1",
-                                       f_scale=loss_scale, x_scale="jac", max_nfev=max_nfev,
-                                       method="trf")
-    f, poses = unpack(sol.x)
-    r = residuals(sol.x)
-    return RefineResult(f, np.stack([R for R, _ in poses]), np.stack([t for _, t in poses]),
-                        float(np.sqrt(np.mean(r ** 2))))
+    sol = scipy.optimize.least_squares(residuals, np.zeros(5), loss="soft_l1", f_scale=loss_scale,
+                                       x_scale="jac", max_nfev=max_nfev, method="trf")
+    R2, t2 = pose(sol.x)
+    return R2, t2, float(sol.cost)
 
 
 # --- pair geometry ---------------------------------------------------------------------------
@@ -317,14 +291,19 @@ def pair_geometry(rgb_a: np.ndarray, rgb_b: np.ndarray, pair: tuple[int, int] = 
     return PairGeometry(tuple(pair), fr, fund, med, hpar)
 
 
-def pair_rejection(geo: PairGeometry, width: int, min_median_flow_640: float = MIN_MEDIAN_FLOW_640
-                   ) -> str | None:
-    """Why a pair cannot constrain f / initialise depth (None when it can)."""
+def pair_rejection(geo: PairGeometry, width: int, min_median_flow_640: float = MIN_MEDIAN_FLOW_640,
+                   require_flow: bool = True) -> str | None:
+    """Why a pair cannot initialise depth / seed the focal (None when it can).
+
+    require_flow=False skips the median-flow test: such a pair still serves as an extra view in
+    the bundle adjustment, where its pose is pinned by wider pairs and its (mostly rotational)
+    flow still constrains f.
+    """
     s = width / 640.0
     n_inl = int(geo.fundamental.inliers.sum())
     if n_inl < MIN_INLIERS:
         return f"{n_inl} F inliers (< {MIN_INLIERS})"
-    if geo.median_flow < min_median_flow_640 * s:
+    if require_flow and geo.median_flow < min_median_flow_640 * s:
         return f"median flow {geo.median_flow:.1f} px (< {min_median_flow_640 * s:.1f})"
     if geo.homography_parallax < MIN_HOMOGRAPHY_PARALLAX_640 * s:
         return (f"homography explains the flow to {geo.homography_parallax:.2f} px "
@@ -375,18 +354,26 @@ def pair_observations(geo: PairGeometry) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def build_stars(observations: dict, max_points: int = STAR_POINTS,
-                seed: int = epipolar.RNG_SEED) -> list[Star]:
+                seed: int = epipolar.RNG_SEED, wide: set | None = None) -> list[Star]:
     """Group pair observations {(i, j): (pts, obs, usable, F)} by reference frame i into stars.
 
     Keeps points usable in at least min(2, V) views (multi-view tracks first), at most
-    max_points per star (random subset, fixed seed).
+    max_points per star (random subset, fixed seed). wide: the pairs with enough parallax to
+    initialise a star (default: all); a reference frame without one is dropped, and the widest
+    such pair becomes the star's view 0 (the one that sets its initial scale).
     """
     rng = np.random.default_rng(seed)
+    wide = set(observations) if wide is None else set(wide)
     by_ref: dict[int, list] = {}
     for (i, j), item in sorted(observations.items()):
         by_ref.setdefault(i, []).append((j, *item))
     stars = []
     for ref, items in by_ref.items():
+        wide_views = [it[0] for it in items if (ref, it[0]) in wide]
+        if not wide_views:
+            continue
+        first = max(wide_views)
+        items = sorted(items, key=lambda it: it[0] != first)
         pts = items[0][1]
         obs = np.stack([it[2] for it in items])  # (V, N, 2)
         mask = np.stack([it[3] for it in items])  # (V, N)
@@ -398,18 +385,6 @@ def build_stars(observations: dict, max_points: int = STAR_POINTS,
         stars.append(Star(ref, tuple(it[0] for it in items), pts[keep], obs[:, keep],
                           mask[:, keep], np.stack([it[4] for it in items])))
     return stars
-
-
-class _Batch(NamedTuple):
-    """Stars padded to S x V x N (masks zero on padding)."""
-
-    pts: np.ndarray  # (S, N, 2)
-    obs: np.ndarray  # (S, V, N, 2)
-    mask: np.ndarray  # (S, V, N) bool
-    R0: np.ndarray  # (S, V, 3, 3) initial rotations (ref -> view)
-    t0: np.ndarray  # (S, V, 3) initial translations, |t0[:, 0]| = 1
-    basis: np.ndarray  # (S, 2, 3) tangent basis of t0[:, 0]
-    free: np.ndarray  # (S, V, 6) bool: which pose parameters exist
 
 
 def _rodrigues(r, xp=np):
@@ -428,19 +403,6 @@ def _rodrigues(r, xp=np):
                   xp.stack([r[..., 2], z, -r[..., 0]], -1),
                   xp.stack([-r[..., 1], r[..., 0], z], -1)], -2)
     return xp.eye(3) + a * k + b * (k @ k)
-
-
-def _star_poses(q, R0, t0, basis, xp=np):
-    """Pose parameters q (V, 6) of one star -> rotations (V, 3, 3), translations (V, 3).
-
-    q[v, :3] rotates on the left of R0[v]; q[v, 3:] moves t0[v]. View 0 keeps a unit translation
-    moved in its tangent plane (q[0, 3:5]; q[0, 5] unused): that is the star's scale gauge.
-    """
-    R = _rodrigues(q[:, :3], xp) @ R0
-    first = t0[0] + q[0, 3:5] @ basis
-    first = first / xp.linalg.norm(first)
-    t = xp.concatenate([first[None], t0[1:] + q[1:, 3:]], axis=0)
-    return R, t
 
 
 def _project_star(f, pp, pts, obs, mask, R, t, xp=np, gn_steps: int = INV_DEPTH_GN_STEPS):
@@ -512,47 +474,131 @@ def _init_star(star: Star, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return Rs, ts, ok
 
 
-def _make_batch(stars: Sequence[Star], K: np.ndarray) -> tuple[_Batch, list[int]]:
-    """Pad stars (views that failed to initialise are masked out) -> (batch, kept star indices)."""
-    inits = [(k, (s, *_init_star(s, K))) for k, s in enumerate(stars)]
-    inits = [(k, it) for k, it in inits if it[3][0]]
-    if not inits:
+def _init_graph(stars: Sequence[Star], inits: Sequence[tuple], link: bool = True):
+    """Chain the stars' relative poses inits[k] = (R (V, 3, 3), t (V, 3), ok (V,)) into
+    absolute poses of frame nodes.
+
+    Stars are taken in reference-frame order. With ``link``, a star whose reference frame already
+    has a pose gets its scale from the views that also have one (median ratio of translation
+    lengths) and poses its other views; a star that cannot be linked (or every star, without
+    ``link``) starts a new component with its reference frame at the origin and its own scale.
+    Nodes are (frame, component) pairs with world-to-camera poses in their component's frame.
+
+    Returns (nodes [(frame, comp)], R0 (K, 3, 3), t0 (K, 3), ref_node (S,), view_nodes
+    (S, V) (padding: the ref node), views_ok (S, V) bool, kept star indices).
+    """
+    node_of: dict = {}
+    R0: list = []
+    t0: list = []
+
+    def add(frame, comp, R, t):
+        node_of[(frame, comp)] = len(R0)
+        R0.append(R)
+        t0.append(t)
+
+    n_comp = 0
+    refs, views, oks, kept = [], [], [], []
+    for k in sorted(range(len(stars)), key=lambda k: stars[k].ref):
+        star = stars[k]
+        Rs, ts, ok = inits[k]
+        if not ok[0]:
+            continue
+        comp, lam = None, None
+        # link into the first component that poses the reference and one of the views
+        for c in range(n_comp if link else 0):
+            if (star.ref, c) not in node_of:
+                continue
+            Ri, ti = R0[node_of[(star.ref, c)]], t0[node_of[(star.ref, c)]]
+            ratios = []
+            for v, j in enumerate(star.views):
+                if ok[v] and (j, c) in node_of:
+                    Rj, tj = R0[node_of[(j, c)]], t0[node_of[(j, c)]]
+                    t_ji = tj - Rj @ Ri.T @ ti
+                    ratios.append(np.linalg.norm(t_ji) / max(np.linalg.norm(ts[v]), 1e-12))
+            if ratios:
+                comp, lam = c, float(np.median(ratios))
+                break
+        if comp is None:
+            comp, lam = n_comp, 1.0
+            n_comp += 1
+            add(star.ref, comp, np.eye(3), np.zeros(3))
+        Ri, ti = R0[node_of[(star.ref, comp)]], t0[node_of[(star.ref, comp)]]
+        for v, j in enumerate(star.views):
+            if ok[v] and (j, comp) not in node_of:
+                add(j, comp, Rs[v] @ Ri, Rs[v] @ ti + lam * ts[v])
+        refs.append(node_of[(star.ref, comp)])
+        views.append([node_of[(j, comp)] if ok[v] else node_of[(star.ref, comp)]
+                      for v, j in enumerate(star.views)])
+        oks.append(ok)
+        kept.append(k)
+    if not kept:
         raise InputError("bundle adjustment: no frame pair could be initialised")
-    S = len(inits)
-    V = max(len(it[0].views) for _, it in inits)
-    N = max(len(it[0].pts) for _, it in inits)
-    pts, obs = np.zeros((S, N, 2)), np.zeros((S, V, N, 2))
-    mask, free = np.zeros((S, V, N), bool), np.zeros((S, V, 6), bool)
-    R0, t0 = np.tile(np.eye(3), (S, V, 1, 1)), np.tile([0.0, 0.0, 1.0], (S, V, 1))
-    basis = np.zeros((S, 2, 3))
-    for s, (_, (star, Rs, ts, ok)) in enumerate(inits):
-        v_n, n_n = star.obs.shape[:2]
-        pts[s, :n_n], obs[s, :v_n, :n_n] = star.pts, star.obs
-        mask[s, :v_n, :n_n] = star.mask & ok[:, None]
-        R0[s, :v_n], t0[s, :v_n] = Rs, ts
-        free[s, :v_n] = ok[:, None]
-        free[s, 0, 5] = False  # view 0: unit translation, 2 tangent parameters
-        basis[s] = _tangent_basis(ts[0])
-    return _Batch(pts, obs, mask, R0, t0, basis, free), [k for k, _ in inits]
+    nodes = sorted(node_of, key=node_of.get)
+    V = max(len(v) for v in views)
+    view_nodes = np.array([v + [r] * (V - len(v)) for v, r in zip(views, refs)])
+    views_ok = np.array([np.r_[o, np.zeros(V - len(o), bool)] for o in oks])
+    return nodes, np.stack(R0), np.stack(t0), np.array(refs), view_nodes, views_ok, kept
 
 
-@dataclass(frozen=True)
-class BundleResult:
-    """Result of :func:`bundle_adjust_stars` (lists follow the kept stars)."""
+class _Problem(NamedTuple):
+    """A bundle-adjustment problem: S stars padded to V views and N points, K frame nodes."""
 
-    focal: float
-    star_index: tuple[int, ...]  # indices (into the input stars) that were adjusted
-    rotations: list  # per star (V, 3, 3) ref -> view
-    translations: list  # per star (V, 3); view 0 has unit norm (the star's gauge)
-    inv_depth: list  # per star (N,) inverse depth of each point along its reference ray
-    rms_px: float  # RMS reprojection residual over the used observations
-    n_obs: int  # observations used after outlier trimming
+    pts: np.ndarray  # (S, N, 2) reference pixels
+    obs: np.ndarray  # (S, V, N, 2) observations
+    mask: np.ndarray  # (S, V, N) bool
+    ref_node: np.ndarray  # (S,) int
+    view_nodes: np.ndarray  # (S, V) int (padding: the ref node, masked out)
+    R0: np.ndarray  # (K, 3, 3) initial world-to-camera rotations of the nodes
+    t0: np.ndarray  # (K, 3)
+    free: np.ndarray  # (1 + 6 K,) bool: [log f, per node (rotation 3, translation 3)]
 
 
-def _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp):
-    """One star's residuals (V, N, 2) as a function of log f and its pose parameters (V, 6)."""
-    R, t = _star_poses(q, R0, t0, basis, jnp)
-    return _project_star(jnp.exp(log_f), pp, pts, obs, mask, R, t, jnp)[1]
+def _make_problem(stars: Sequence[Star], inits: Sequence[tuple], fix_focal: bool, link: bool):
+    """Chain (see _init_graph) and pad stars; fix each component's gauge (root pose and one
+    scale coordinate). Returns (problem, nodes, kept star indices)."""
+    nodes, R0, t0, refs, view_nodes, views_ok, kept = _init_graph(stars, inits, link)
+    # pad to bucketed shapes: each new (S, V, N) costs a ~10 s XLA compile of the Jacobian, so
+    # problems of similar size (and both stages of one solve) share one; padded stars observe
+    # nothing and touch node 0 only
+    V = view_nodes.shape[1]
+    S = -(-len(kept) // STAR_BUCKET) * STAR_BUCKET
+    N = max(max(len(stars[k].pts) for k in kept), STAR_POINTS)
+    N = -(-N // POINT_BUCKET) * POINT_BUCKET
+    refs = np.r_[refs, np.zeros(S - len(kept), int)]
+    view_nodes = np.concatenate([view_nodes, np.zeros((S - len(kept), V), int)])
+    pts, obs, mask = np.zeros((S, N, 2)), np.zeros((S, V, N, 2)), np.zeros((S, V, N), bool)
+    for s, k in enumerate(kept):
+        v_n, n_n = stars[k].obs.shape[:2]
+        pts[s, :n_n], obs[s, :v_n, :n_n] = stars[k].pts, stars[k].obs
+        mask[s, :v_n, :n_n] = stars[k].mask & views_ok[s, :v_n, None]
+    free = np.ones(1 + 6 * len(nodes), bool)
+    free[0] = not fix_focal
+    comps = np.array([c for _, c in nodes])
+    for c in np.unique(comps):
+        members = np.flatnonzero(comps == c)
+        root = members[0]
+        free[1 + 6 * root: 7 + 6 * root] = False  # the component's frame
+        far = members[np.argmax(np.linalg.norm(t0[members], axis=1))]
+        if np.linalg.norm(t0[far]) > 0:  # the component's scale: its largest translation entry
+            free[4 + 6 * far + int(np.argmax(np.abs(t0[far])))] = False
+    return _Problem(pts, obs, mask, refs, view_nodes, R0, t0, free), nodes, kept
+
+
+def _node_pose(q, R0, t0, xp=np):
+    """Node pose parameters q (..., 6) -> (R (..., 3, 3), t (..., 3)): left rotation update and
+    additive translation update of (R0, t0)."""
+    return _rodrigues(q[..., :3], xp) @ R0, t0 + q[..., 3:]
+
+
+def _star_residuals_jax(log_f, q_ref, q_views, R0_ref, t0_ref, R0_views, t0_views, pts, obs,
+                        mask, pp):
+    """One star's residuals (V, N, 2) from log f and the pose parameters of its ref (6) and
+    view (V, 6) nodes: relative poses T_ji = T_j T_i^-1, closed-form depths, reprojection."""
+    R_i, t_i = _node_pose(q_ref, R0_ref, t0_ref, jnp)
+    R_j, t_j = _node_pose(q_views, R0_views, t0_views, jnp)
+    R_ji = R_j @ R_i.T
+    t_ji = t_j - jnp.einsum("vij,j->vi", R_ji, t_i)
+    return _project_star(jnp.exp(log_f), pp, pts, obs, mask, R_ji, t_ji, jnp)[1]
 
 
 def _soft_l1(r2, c):
@@ -560,137 +606,216 @@ def _soft_l1(r2, c):
     return 2.0 * c * c * (jnp.sqrt(1.0 + r2 / (c * c)) - 1.0)
 
 
-def _star_cost(log_f, q, pts, obs, mask, R0, t0, basis, pp, c):
-    r = _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp)
-    return jnp.sum(_soft_l1(jnp.sum(r * r, -1), c))
-
-
-def _star_normal_equations(log_f, q, pts, obs, mask, R0, t0, basis, pp, c):
-    """IRLS Gauss-Newton blocks of one star over [log f, q (V*6)]: (H (1+6V, 1+6V), g, cost).
-
-    Soft-L1 as iteratively reweighted least squares: each observation (2 residuals) gets the
-    weight rho'(|r|^2) = 1 / sqrt(1 + |r|^2 / c^2).
-    """
-    r = _star_residuals_jax(log_f, q, pts, obs, mask, R0, t0, basis, pp)  # (V, N, 2)
-    d_f, d_q = jax.jacfwd(_star_residuals_jax, argnums=(0, 1))(log_f, q, pts, obs, mask, R0, t0,
-                                                               basis, pp)
-    J = jnp.concatenate([d_f.reshape(-1, 1), d_q.reshape(r.size, -1)], axis=1)  # (V N 2, 1+6V)
+def _star_normal_equations(log_f, q_ref, q_views, *consts_and_c):
+    """IRLS Gauss-Newton blocks of one star over [log f, q_ref (6), q_views (6 V)]:
+    (H (7+6V, 7+6V), g (7+6V,), cost). Soft-L1 as reweighted least squares: each observation
+    (2 residuals) gets the weight rho'(|r|^2) = 1 / sqrt(1 + |r|^2 / c^2)."""
+    *consts, c = consts_and_c
+    r = _star_residuals_jax(log_f, q_ref, q_views, *consts)  # (V, N, 2)
+    d = jax.jacfwd(_star_residuals_jax, argnums=(0, 1, 2))(log_f, q_ref, q_views, *consts)
+    J = jnp.concatenate([d[0].reshape(-1, 1), d[1].reshape(r.size, -1),
+                         d[2].reshape(r.size, -1)], axis=1)  # (V N 2, 7 + 6 V)
     r2 = jnp.sum(r * r, -1)
     w = jnp.repeat((1.0 / jnp.sqrt(1.0 + r2 / (c * c))).reshape(-1), 2)  # (V N 2,)
     Jw = J * w[:, None]
     return J.T @ Jw, Jw.T @ r.reshape(-1), jnp.sum(_soft_l1(r2, c))
 
 
-_AXES = (None, 0, 0, 0, 0, 0, 0, 0, None, None)
+_AXES = (None, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)
 _batched_normal_equations = jax.jit(jax.vmap(_star_normal_equations, in_axes=_AXES))
-_batched_cost = jax.jit(lambda *a: jnp.sum(jax.vmap(_star_cost, in_axes=_AXES)(*a)))
 _batched_residuals = jax.jit(jax.vmap(_star_residuals_jax, in_axes=_AXES[:-1]))
 
 
-def _levenberg_marquardt(batch: _Batch, mask, pp, log_f, q, fix_focal: bool, log_f_bounds,
-                         loss_scale: float, max_iters: int):
-    """Robust LM over log f (unless fixed) and the free pose parameters of all stars.
+class _Evaluator:
+    """Evaluates the padded problem in JAX (float64; construct and call inside
+    ``jax.enable_x64(True)``) from the global parameter vector x = [log f, node params (6 K)]."""
 
-    The normal equations have an arrow shape (f couples every star; stars are independent
-    otherwise) and only ~1 + 6 V S unknowns, so they are assembled densely from per-star blocks
-    computed in JAX (float64, exact forward-mode Jacobians through the closed-form depths) and
-    solved with numpy. Returns (log_f, q).
+    def __init__(self, prob: _Problem, mask: np.ndarray, pp, loss_scale: float):
+        self.prob = prob
+        f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+        self.consts = (f64(prob.R0[prob.ref_node]), f64(prob.t0[prob.ref_node]),
+                       f64(prob.R0[prob.view_nodes]), f64(prob.t0[prob.view_nodes]),
+                       f64(prob.pts), f64(prob.obs), jnp.asarray(mask), f64(pp))
+        self.c = f64(loss_scale)
+        S, V = prob.view_nodes.shape
+        # global column of each star's block column: [log f, ref node (6), view nodes (6 V)]
+        node_cols = lambda n: 1 + 6 * n[..., None] + np.arange(6)  # noqa: E731
+        self.cols = np.concatenate([np.zeros((S, 1), int), node_cols(prob.ref_node),
+                                    node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)
+
+    def _args(self, x):
+        q = x[1:].reshape(-1, 6)  # gathered in numpy: eager JAX gathers would compile per shape
+        return (jnp.asarray(x[0], jnp.float64), jnp.asarray(q[self.prob.ref_node], jnp.float64),
+                jnp.asarray(q[self.prob.view_nodes], jnp.float64))
+
+    def residuals(self, x) -> np.ndarray:
+        return np.asarray(_batched_residuals(*self._args(x), *self.consts))  # (S, V, N, 2)
+
+    def cost(self, x) -> float:
+        """Soft-L1 cost (same as the normal equations'), from the residuals: one compile less."""
+        r2 = np.sum(self.residuals(x) ** 2, axis=-1)
+        c2 = float(self.c) ** 2
+        return float(np.sum(2.0 * c2 * (np.sqrt(1.0 + r2 / c2) - 1.0)))
+
+    def normal_equations(self, x):
+        """Dense (H, g, cost) over all 1 + 6 K parameters (fixed ones included)."""
+        Hs, gs, costs = (np.asarray(a) for a in
+                         _batched_normal_equations(*self._args(x), *self.consts, self.c))
+        n = x.size
+        H, g = np.zeros((n, n)), np.zeros(n)
+        np.add.at(H, (self.cols[:, :, None], self.cols[:, None, :]), Hs)
+        np.add.at(g, self.cols, gs)
+        return H, g, float(costs.sum())
+
+
+def _levenberg_marquardt(ev: _Evaluator, x: np.ndarray, free: np.ndarray, log_f_bounds,
+                         max_iters: int) -> tuple[np.ndarray, float]:
+    """Robust LM on the free entries of x; returns (x, standard error of log f or NaN).
+
+    Only 1 + 6 K unknowns (K frame nodes; the point depths are eliminated), so the normal
+    equations are assembled densely from per-star blocks computed in JAX (exact forward-mode
+    Jacobians through the closed-form depths) and solved by Cholesky.
     """
-    S, V, _ = batch.mask.shape
-    free = batch.free.reshape(S, V * 6)
-    n_f = 0 if fix_focal else 1
-    offsets = n_f + np.r_[0, np.cumsum(free.sum(1))[:-1]]
-    n_x = n_f + int(free.sum())
-    consts = [jnp.asarray(a, jnp.float64) for a in (batch.pts, batch.obs, mask, batch.R0,
-                                                    batch.t0, batch.basis)]
-    ppj, c = jnp.asarray(pp, jnp.float64), jnp.asarray(loss_scale, jnp.float64)
-
-    def call(fn, log_f, q):
-        return fn(jnp.asarray(log_f, jnp.float64), jnp.asarray(q), *consts, ppj, c)
-
-    def assemble(Hs, gs):
-        H, g = np.zeros((n_x, n_x)), np.zeros(n_x)
-        for s in range(S):
-            idx = offsets[s] + np.arange(int(free[s].sum()))
-            sel = np.flatnonzero(free[s]) + 1  # block column of each free parameter
-            H[np.ix_(idx, idx)] += Hs[s][np.ix_(sel, sel)]
-            g[idx] += gs[s][sel]
-            if n_f:
-                H[0, 0] += Hs[s][0, 0]
-                H[0, idx] += Hs[s][0, sel]
-                H[idx, 0] += Hs[s][sel, 0]
-                g[0] += gs[s][0]
-        return H, g
-
-    def step(log_f, q, dx):
-        q2 = q.reshape(S, V * 6).copy()
-        for s in range(S):
-            q2[s, free[s]] += dx[offsets[s]:offsets[s] + int(free[s].sum())]
-        lf = log_f if not n_f else float(np.clip(log_f + dx[0], *log_f_bounds))
-        return lf, q2.reshape(q.shape)
-
+    idx = np.flatnonzero(free)
     lam = LM_LAMBDA0
     for _ in range(max_iters):
-        Hs, gs, costs = (np.asarray(a) for a in call(_batched_normal_equations, log_f, q))
-        cost = float(costs.sum())
-        H, g = assemble(Hs, gs)
+        H, g, cost = ev.normal_equations(x)
+        H, g = H[np.ix_(idx, idx)], g[idx]
         diag = np.maximum(np.diag(H), 1e-12)
         improved = False
         while lam < LM_LAMBDA_MAX:
-            dx = np.linalg.solve(H + lam * np.diag(diag), -g)
-            lf2, q2 = step(log_f, q, dx)
-            new = float(call(_batched_cost, lf2, q2))
+            # sparse LU: H is block diagonal (stage 1) or arrow-shaped around f; a dense
+            # factorisation of ~1000 unknowns costs far more on a shared 2-core machine
+            dx = scipy.sparse.linalg.spsolve(scipy.sparse.csc_matrix(H + lam * np.diag(diag)), -g)
+            if not np.all(np.isfinite(dx)):
+                lam *= 4.0
+                continue
+            x_new = x.copy()
+            x_new[idx] += dx
+            x_new[0] = np.clip(x_new[0], *log_f_bounds)
+            new = ev.cost(x_new)
             if np.isfinite(new) and new < cost:
                 improved = True
                 break
             lam *= 4.0
         if not improved:
             break
-        log_f, q, lam = lf2, q2, max(lam / 3.0, 1e-9)
+        x, lam = x_new, max(lam / 3.0, 1e-9)
         if cost - new < BA_FTOL * cost or np.max(np.abs(dx)) < BA_FTOL:
             break
-    return log_f, q
+    # standard error of log f: Gauss-Newton covariance (IRLS-weighted) scaled by the residual
+    # variance. A lower bound in practice: correlated flow errors and rolling shutter make the
+    # real scatter larger, so use it to compare setups, not as an error bar.
+    sigma = float("nan")
+    if free[0]:
+        H, _, cost = ev.normal_equations(x)
+        n_res = 2 * int(np.asarray(ev.consts[6]).sum())
+        var = 2.0 * cost / max(n_res - idx.size, 1)
+        try:
+            sigma = math.sqrt(var * np.linalg.inv(H[np.ix_(idx, idx)])[0, 0])
+        except np.linalg.LinAlgError:
+            pass
+    return x, sigma
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """Result of :func:`bundle_adjust_stars`."""
+
+    focal: float
+    nodes: tuple[tuple[int, int], ...]  # (frame, component) of each pose node
+    rotations: np.ndarray  # (K, 3, 3) world-to-camera rotation of each node (its component's frame)
+    translations: np.ndarray  # (K, 3); each component's scale is its own (gauge)
+    star_index: tuple[int, ...]  # input stars that were adjusted
+    inv_depth: list  # per adjusted star (N,) inverse depth of each point along its reference ray
+    rms_px: float  # RMS reprojection residual (px per coordinate) over the used observations
+    n_obs: int  # observations used after outlier trimming
+    sigma_rel: float = float("nan")  # formal standard error of f relative to f (NaN if fixed)
+
+    @property
+    def n_components(self) -> int:
+        return len({c for _, c in self.nodes})
+
+    def relative_pose(self, i: int, j: int) -> np.ndarray | None:
+        """(4, 4) T_ji (camera i -> camera j) when frames i and j share a component."""
+        where = {n: k for k, n in enumerate(self.nodes)}
+        for (frame, comp), k in where.items():
+            if frame == i and (j, comp) in where:
+                l = where[(j, comp)]
+                R = self.rotations[l] @ self.rotations[k].T
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, self.translations[l] - R @ self.translations[k]
+                return T
+        return None
+
+
+def _solve(prob: _Problem, pp, x: np.ndarray, bounds, loss_scale: float, outlier_px: float,
+           max_iters: int):
+    """Two robust LM solves with outlier trimming in between -> (x, mask, sigma_rel, residuals)."""
+    mask = prob.mask
+    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
+        for trim in (False, True):
+            if trim:  # drop gross outliers of the first solve, then solve again from there
+                r = _Evaluator(prob, mask, pp, loss_scale).residuals(x)
+                mask = mask & (np.linalg.norm(r, axis=-1) < outlier_px)
+            ev = _Evaluator(prob, mask, pp, loss_scale)
+            x, sigma = _levenberg_marquardt(ev, x, prob.free, bounds, max_iters)
+        r = ev.residuals(x)
+    return x, mask, sigma, r
+
+
+def _relative_poses(prob: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per padded star, each view's pose relative to its reference: (S, V, 3, 3), (S, V, 3)."""
+    R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
+    R_i, t_i = R[prob.ref_node], t[prob.ref_node]  # (S, 3, 3), (S, 3)
+    R_ji = R[prob.view_nodes] @ np.swapaxes(R_i, -1, -2)[:, None]
+    return R_ji, t[prob.view_nodes] - np.einsum("svij,sj->svi", R_ji, t_i)
 
 
 def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height: int, *,
                         fix_focal: bool = False, loss_scale: float = REFINE_LOSS_SCALE_PX,
                         outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
                         focal_range_w: tuple[float, float] = FOCAL_RANGE_W) -> BundleResult:
-    """Bundle adjustment of f (unless fixed) and every star's view poses on reprojection errors.
+    """Bundle adjustment of f (unless fixed) and the absolute poses of all frames of the stars.
 
-    Point depths are eliminated in closed form (variable projection, :func:`_project_star`), so
-    the solver sees 1 + ~6 V parameters per star. Robust soft-L1 loss (scale loss_scale px);
-    after a first solve, observations with a residual above outlier_px are dropped (the
-    closed-form depths are not robust) and the problem is solved again from there.
+    Frames shared by several stars (a star's views are other stars' references or views) have one
+    pose, so the stars' scales and poses must agree: multi-view constraints well beyond those of
+    independent pairs. Point depths are eliminated in closed form (variable projection,
+    :func:`_project_star`), leaving 1 + 6 x (frames) unknowns. Robust soft-L1 loss (scale
+    loss_scale px); in each solve, observations with a residual above outlier_px after a first
+    pass are dropped (the closed-form depths are not robust) and the problem is solved again.
+
+    Two stages: every star is first adjusted on its own (f fixed at focal0, all stars batched in
+    one block-diagonal problem) so that its views' poses and scale ratios agree with all of its
+    tracks; only then are the stars chained into one trajectory and f is freed. Chaining the
+    raw two-view poses instead made the result depend on focal0 (local minima) at 320x240.
     """
     pp = principal_point(width, height)
-    batch, kept = _make_batch(stars, intrinsics(focal0, width, height))
+    K0 = intrinsics(focal0, width, height)
     bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
-    log_f = float(np.clip(math.log(focal0), *bounds))
-    q = np.zeros(batch.free.shape)
-    mask = batch.mask
-    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
-        for trim in (False, True):
-            if trim:  # drop gross outliers of the first solve, then solve again from there
-                r = np.asarray(_batched_residuals(
-                    jnp.asarray(log_f, jnp.float64), jnp.asarray(q), jnp.asarray(batch.pts),
-                    jnp.asarray(batch.obs), jnp.asarray(mask), jnp.asarray(batch.R0),
-                    jnp.asarray(batch.t0), jnp.asarray(batch.basis), jnp.asarray(pp, jnp.float64)))
-                mask = mask & (np.linalg.norm(r, axis=-1) < outlier_px)
-            log_f, q = _levenberg_marquardt(batch, mask, pp, log_f, q, fix_focal, bounds,
-                                            loss_scale, max_iters)
-    f = focal0 if fix_focal else math.exp(log_f)
-    rots, trans, rhos, sq = [], [], [], 0.0
-    for s, k in enumerate(kept):
-        v_n, n_n = stars[k].obs.shape[:2]
-        R, t = _star_poses(q[s], batch.R0[s], batch.t0[s], batch.basis[s])
-        rho, r = _project_star(f, pp, batch.pts[s], batch.obs[s], mask[s], R, t)
-        sq += float((r ** 2).sum())
-        rots.append(R[:v_n])
-        trans.append(t[:v_n])
-        rhos.append(rho[:n_n])
+    log_f0 = float(np.clip(math.log(focal0), *bounds))
+    inits = [_init_star(star, K0) for star in stars]
+    if len(stars) > 1:
+        prob, _, kept = _make_problem(stars, inits, fix_focal=True, link=False)
+        x = np.zeros(prob.free.size)
+        x[0] = log_f0
+        x, _, _, _ = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+        R_ji, t_ji = _relative_poses(prob, x)
+        for s, k in enumerate(kept):
+            v_n = len(stars[k].views)
+            inits[k] = (R_ji[s, :v_n], t_ji[s, :v_n], inits[k][2])
+    prob, nodes, kept = _make_problem(stars, inits, fix_focal, link=True)
+    x = np.zeros(prob.free.size)
+    x[0] = log_f0
+    x, mask, sigma, r = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+    f = focal0 if fix_focal else math.exp(x[0])
+    R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
+    R_ji, t_ji = _relative_poses(prob, x)
+    rhos = [_project_star(f, pp, prob.pts[s], prob.obs[s], mask[s], R_ji[s], t_ji[s])[0]
+            [:len(stars[k].pts)] for s, k in enumerate(kept)]
     n_obs = int(mask.sum())
-    return BundleResult(f, tuple(kept), rots, trans, rhos, math.sqrt(sq / max(n_obs, 1) / 2), n_obs)
+    rms = math.sqrt(float((r ** 2).sum()) / max(n_obs, 1) / 2)
+    return BundleResult(f, tuple(nodes), R, t, tuple(kept), rhos, rms, n_obs, sigma)
 
 
 # --- focal estimation ------------------------------------------------------------------------
@@ -705,7 +830,7 @@ class FocalEstimate:
     width: int
     height: int
     pairs: tuple[tuple[int, int], ...]  # pairs used
-    per_pair_focal: np.ndarray  # (P,) each used pair's own Mendonca-Cipolla argmin (diagnostic)
+    per_pair_focal: np.ndarray  # (P,) each wide pair's own Mendonca-Cipolla argmin (diagnostic)
     rejected: dict = field(default_factory=dict)  # pair -> reason
     bundle: BundleResult | None = None
     stars: tuple[Star, ...] = ()
@@ -719,27 +844,28 @@ class FocalEstimate:
         return self.bundle.rms_px if self.bundle is not None else float("nan")
 
     def relative_poses(self) -> dict:
-        """{(ref, view): (4, 4) T_view_ref with unit translation} from the bundle adjustment."""
+        """{(i, j): (4, 4) T_ji with unit translation} of the used pairs, from the bundle
+        adjustment (pairs whose frames ended in different components are left out)."""
         out = {}
         if self.bundle is None:
             return out
-        for k, R, t in zip(self.bundle.star_index, self.bundle.rotations, self.bundle.translations):
-            star = self.stars[k]
-            for v, j in enumerate(star.views):
-                T = np.eye(4)
-                T[:3, :3], T[:3, 3] = R[v], t[v] / np.linalg.norm(t[v])
-                out[(star.ref, j)] = T
-    
+        for i, j in self.pairs:
+            T = self.bundle.relative_pose(i, j)
+            if T is not None and np.linalg.norm(T[:3, 3]) > 0:
+                T[:3, 3] /= np.linalg.norm(T[:3, 3])
+                out[(i, j)] = T
         return out
 
 
-def focal_from_stars(stars: Sequence[Star], width: int, height: int, *, refine: bool = True,
+def focal_from_stars(stars: Sequence[Star], width: int, height: int, *,
+                     Fs: np.ndarray | None = None, refine: bool = True,
                      ) -> tuple[float, float, np.ndarray, BundleResult | None]:
-    """Focal of one camera from stars: Mendonca-Cipolla on every pair's F, then (refine) the
-    star bundle adjustment from there. Returns (focal, focal_mc, per-pair MC argmin, bundle)."""
+    """Focal of one camera from stars: Mendonca-Cipolla on the fundamental matrices Fs (P, 3, 3)
+    (default: every view's), then (refine) the bundle adjustment from there.
+    Returns (focal, focal_mc, per-pair MC argmin, bundle)."""
     if not stars:
         raise InputError("focal estimation: no usable frame pairs")
-    Fs = np.concatenate([s.Fs for s in stars])
+    Fs = np.concatenate([s.Fs for s in stars]) if Fs is None else np.asarray(Fs)
     f_mc, per_pair = focal_from_fundamentals(Fs, width, height)
     if not refine:
         return f_mc, f_mc, per_pair, None
@@ -755,35 +881,49 @@ def estimate_focal(frames: Sequence[np.ndarray], pairs: Sequence[tuple[int, int]
     """Self-calibrate one focal length (px) from frame pairs of a video.
 
     frames: RGB (H, W, 3) uint8 images of one size; pairs: (i, j) indices into frames, default
-    :func:`auto_pairs`. Pairs sharing a first index form a star (multi-view tracks). Pairs without
-    parallax or inliers are rejected (reasons in the result); InputError when none is left.
+    :func:`auto_pairs`. Pairs sharing a first index form a star (multi-view tracks); stars that
+    share frames are tied together in the bundle adjustment. Pairs with enough median flow and
+    parallax ("wide") seed the Mendonca-Cipolla estimate and the stars; pairs that only lack
+    median flow join as extra views; the rest are rejected (reasons in the result). InputError
+    when no wide pair is left.
     """
     if len(frames) < 2:
-        raise InputError(f"frames: need at least 2 images to estimate a focal length, got {len(frames)}")
+        raise InputError("frames: need at least 2 images to estimate a focal length, "
+                         f"got {len(frames)}")
     height, width = np.asarray(frames[0]).shape[:2]
     pairs = auto_pairs(len(frames)) if pairs is None else [tuple(map(int, p)) for p in pairs]
     dis = flowmod.make_dis(preset)
-    observations, rejected = {}, {}
+    observations, rejected, wide = {}, {}, set()
     for i, j in pairs:
         if not (0 <= i < len(frames) and 0 <= j < len(frames)) or i == j:
-            raise InputError(f"pairs: ({i}, {j}) is not a pair of distinct indices below {len(frames)}")
+            raise InputError(f"pairs: ({i}, {j}) is not a pair of distinct indices below "
+                             f"{len(frames)}")
         try:
             geo = pair_geometry(frames[i], frames[j], (i, j), preset=preset, dis=dis)
         except InputError as err:  # too few confident correspondences / RANSAC failure
             rejected[(i, j)] = str(err)
             continue
-        why = pair_rejection(geo, width, min_median_flow_640)
+        why = pair_rejection(geo, width, min_median_flow_640, require_flow=False)
         if why is not None:
             rejected[(i, j)] = why
             continue
+        if pair_rejection(geo, width, min_median_flow_640) is None:
+            wide.add((i, j))
         # keep only the grid observations: the dense flows of ~100 pairs would not fit in memory
         observations[(i, j)] = (*pair_observations(geo), geo.fundamental.F)
-    if not observations:
+    if not wide:
         detail = "; ".join(f"{p}: {r}" for p, r in list(rejected.items())[:4])
-        raise InputError(f"estimate_focal: no frame pair has enough parallax and inliers ({detail})")
-    stars = build_stars(observations, max_points_per_star, seed)
-    f, f_mc, per_pair, ba = focal_from_stars(stars, width, height, refine=refine)
-    used = tuple(p for p in sorted(observations))
+        raise InputError("estimate_focal: no frame pair has enough parallax and inliers "
+                         f"({detail})")
+    wide_refs = {i for i, _ in wide}
+    for p in sorted(observations):
+        if p[0] not in wide_refs:
+            rejected[p] = "its first frame has no pair with enough median flow"
+            del observations[p]
+    stars = build_stars(observations, max_points_per_star, seed, wide=wide)
+    Fs = np.stack([observations[p][3] for p in sorted(wide)])
+    f, f_mc, per_pair, ba = focal_from_stars(stars, width, height, Fs=Fs, refine=refine)
+    used = tuple(sorted(observations))
     return FocalEstimate(f, f_mc, width, height, used, per_pair, rejected, ba, tuple(stars))
 
 
@@ -802,22 +942,52 @@ def _essential_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray,
     return R, t.ravel() / np.linalg.norm(t), mask_pose.ravel() > 0
 
 
-def relative_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, *, refine: bool = True,
+def _pose_from_essential(E: np.ndarray, pts0, pts1, K) -> tuple[np.ndarray, np.ndarray]:
+    """Cheirality choice among E's four decompositions (cv2.recoverPose): (R, unit t)."""
+    U, _, Vt = np.linalg.svd(E)
+    E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
+    _, R, t, _ = cv2.recoverPose(E, pts0, pts1, K)
+    return R, t.ravel() / np.linalg.norm(t)
+
+
+def _msac_score(pts0, pts1, K, R, t, threshold: float) -> tuple[float, np.ndarray]:
+    """Truncated-quadratic (MSAC) Sampson cost of a pose, and its inliers (|r| < threshold)."""
+    r = _signed_sampson(fundamental_from_pose(K, K, R, t), np.c_[pts0, np.ones(len(pts0))],
+                        np.c_[pts1, np.ones(len(pts1))])
+    return float(np.sum(np.minimum(r ** 2, threshold ** 2))), np.abs(r) < threshold
+
+
+def relative_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, *,
+                  F: np.ndarray | None = None, refine: bool = True,
+                  threshold: float = epipolar.RANSAC_THRESHOLD_PX,
                   seed: int = epipolar.RNG_SEED) -> tuple[np.ndarray, np.ndarray]:
     """Relative pose of view 1 w.r.t. view 0 from (N, 2) pixel correspondences and a shared K.
 
-    Returns (T_10 (4, 4) with unit translation, inliers (N,) bool). refine: robust Sampson
-    least squares of (R, t) on the inliers after recoverPose.
+    Candidates: the 5-point USAC essential matrix and, when given, ``K^T F K`` of the pair's
+    fundamental matrix, each decomposed with cv2.recoverPose and (refine) refined by robust
+    Sampson least squares on its own inliers; the candidate with the lower MSAC cost on all
+    correspondences wins. A second candidate matters: on low-resolution pairs the 5-point
+    RANSAC sometimes returns a wrong solution (measured: 88 degrees of translation error on one
+    320x240 teddy pair). Refining on inliers only matters too: including the outliers under a
+    soft-L1 loss moved one teddy pose enough to triple the triangulated depth's error.
+    Returns (T_10 (4, 4) with unit translation, inliers of the chosen pose (N,) bool).
     """
     K = np.asarray(K, np.float64)
-    R, t, inl = _essential_pose(pts0, pts1, K, seed)
-    if refine and inl.sum() >= 8:
-        ref = refine_focal_and_poses([(pts0[inl], pts1[inl])], float(K[0, 0]), 1, 1, R[None],
-                                     t[None], K=K)
-        R, t = ref.rotations[0], ref.translations[0]
+    R, t, _ = _essential_pose(pts0, pts1, K, seed)
+    candidates = [(R, t)]
+    if F is not None:
+        candidates.append(_pose_from_essential(K.T @ np.asarray(F, np.float64) @ K, pts0, pts1, K))
+    best = None
+    for R, t in candidates:
+        _, inl = _msac_score(pts0, pts1, K, R, t, threshold)
+        if refine and inl.sum() >= 8:
+            R, t, _ = refine_pose(pts0[inl], pts1[inl], K, R, t)
+        score, inl = _msac_score(pts0, pts1, K, R, t, threshold)
+        if best is None or score < best[2]:
+            best = (R, t, score, inl)
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T, inl
+    T[:3, :3], T[:3, 3] = best[0], best[1]
+    return T, best[3]
 
 
 # --- dense triangulation (pure JAX) ----------------------------------------------------------
@@ -888,18 +1058,20 @@ class TwoViewResult:
     scale: float  # the factor the unit-baseline depths were divided by
     focal_estimated: bool
     flow: np.ndarray  # (H, W, 2) float32 forward flow 0 -> 1
-    sampson: np.ndarray  # (H, W) float32 Sampson distance (px^2) to F
+    sampson: np.ndarray  # (H, W) float32 Sampson distance (px^2) to the F of (K, T_10)
 
 
 def initialize_two_view(rgb0: np.ndarray, rgb1: np.ndarray, K: np.ndarray | None = None, *,
                         focal: float | None = None, preset: str = flowmod.DEFAULT_PRESET,
                         scale: Literal["median_depth", "unit_baseline"] = "median_depth",
-                        seed: int = epipolar.RNG_SEED, check_parallax: bool = True) -> TwoViewResult:
+                        seed: int = epipolar.RNG_SEED, check_parallax: bool = True,
+                        depth_fb_threshold: float = DEPTH_FB_THRESHOLD_PX) -> TwoViewResult:
     """Pose, pseudo-depth D~ and confidence W of frame 0 from frames 0 and 1.
 
     K: known intrinsics; else ``focal`` (px, principal point at the centre), else the focal is
-    self-calibrated from this single pair (weak: prefer :func:`estimate_focal` over many pairs,
-    as :func:`initialize_from_video` does). Raises InputError when the pair has no parallax
+    self-calibrated from this single pair. That last path is unreliable (TUM teddy, four pairs:
+    -64 %, -21 %, -2 %, +12 %): use :func:`estimate_focal` over many pairs, as
+    :func:`initialize_from_video` does (within ~1.5 % on the same data). Raises InputError when the pair has no parallax
     (check_parallax) or too few consistent correspondences.
     """
     rgb0, rgb1 = np.asarray(rgb0), np.asarray(rgb1)
@@ -917,10 +1089,15 @@ def initialize_two_view(rgb0: np.ndarray, rgb1: np.ndarray, K: np.ndarray | None
             focal, *_ = focal_from_stars(stars, width, height)
         K = intrinsics(float(focal), width, height)
     K = np.asarray(K, np.float64)
-    T, _ = relative_pose(pts0, pts1, K, seed=seed)
-    depth, conf, sampson = _dense_depth(jnp.asarray(geo.flow.flow), jnp.asarray(geo.flow.confidence),
+    T, _ = relative_pose(pts0, pts1, K, F=geo.fundamental.F, seed=seed)
+    # the depth's own flow weight (wider than the 1 px gate of the RANSAC sampling) and its
+    # epipolar term against the F of the final pose, so that W measures consistency with the
+    # geometry the depth was triangulated in
+    _, flow_conf = flowmod.fb_confidence(geo.flow.fb_error, depth_fb_threshold)
+    F_pose = fundamental_from_pose(K, K, T[:3, :3], T[:3, 3])
+    depth, conf, sampson = _dense_depth(jnp.asarray(geo.flow.flow), jnp.asarray(flow_conf),
                                         jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32),
-                                        jnp.asarray(geo.fundamental.F, jnp.float32))
+                                        jnp.asarray(F_pose / np.linalg.norm(F_pose), jnp.float32))
     depth, conf = np.asarray(depth, np.float64), np.asarray(conf, np.float32)
     s = 1.0
     if scale == "median_depth":

@@ -20,9 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-#: points at or behind this camera-frame depth (same unit as the depth map) do not project;
-#: the rasterizer's near plane (rosejax.constants.NEAR_PLANE)
-from rosejax.constants import NEAR_PLANE as MIN_DEPTH
+from rosejax.constants import NEAR_PLANE
+
+#: points at or behind this camera-frame depth (same unit as the depth map) do not project:
+#: the rasterizer's near plane, so that a warp and a render agree on what is visible
+MIN_DEPTH: float = NEAR_PLANE
 
 
 class WarpResult(NamedTuple):

@@ -16,7 +16,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.errors import InputError
 from rosejax.render.project import Projected, footprint_extent, project
-from rosejax.render.rasterize import bin_gaussians, composite, count_intersections
+from rosejax.render import native
+from rosejax.render.rasterize import bin_gaussians, count_intersections
 from rosejax.types import Camera, Gaussians
 
 
@@ -68,7 +69,8 @@ def render_with_capacity(
     if gaussians.means.shape[0] == 0:  # nothing to composite (shapes are static, so is this test)
         acc, t_final = jnp.zeros((h, w, values.shape[1]), jnp.float32), jnp.ones((h, w), jnp.float32)
     else:
-        acc, t_final = composite(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
+        # C kernel on the CPU when it was built (ROSEJAX_NATIVE=0 turns it off), pure JAX elsewhere
+        acc, t_final = native.composite_auto(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
     color = acc[..., :3]
     if background is not None:
         color = color + t_final[..., None] * jnp.asarray(background, jnp.float32)

@@ -1,0 +1,233 @@
+"""Native (C, OpenMP) CPU compositing: the same function as ``rasterize.composite``.
+
+``composite_native`` has the signature and the outputs of ``rasterize.composite`` and is a
+``jax.custom_vjp`` whose forward and backward run the C kernels of ``_native/raster.c``
+through ``jax.pure_callback`` (so it works under jit, grad, vmap and scan, on the CPU only).
+``composite_auto`` picks it on the CPU when the library is built and the pure-JAX
+``rasterize.composite`` everywhere else (``jax.lax.platform_dependent``).
+
+The library is the optional extension module ``rosejax.render._rasterc`` built by setup.py;
+``available()`` says whether it was built and loads, ``info()`` what it runs. Environment (read
+once): ``ROSEJAX_NATIVE=0`` turns it off; ``ROSEJAX_NATIVE_ISA=base|avx2`` caps the kernels
+(default: the best of baseline / AVX2+FMA / AVX-512 the CPU has); OpenMP threads over tiles,
+``OMP_NUM_THREADS`` as usual. Results are deterministic and independent of the thread count.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.util
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.constants import ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN
+from rosejax.render.rasterize import TileBins, composite, tile_grid
+
+__all__ = ["available", "composite_auto", "composite_native", "info", "set_isa"]
+
+_MODULE = "rosejax.render._rasterc"
+_ABI_VERSION = 1
+_ENABLED = os.environ.get("ROSEJAX_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+_LIB: ctypes.CDLL | None = None
+_WHY_NOT: str | None = None
+
+# the thresholds as the float32 numbers the JAX path compares against
+_AMAX, _AMIN, _TMIN = (float(np.float32(x)) for x in (ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN))
+
+
+def _load() -> None:
+    global _LIB, _WHY_NOT
+    if not _ENABLED:
+        _WHY_NOT = "disabled by ROSEJAX_NATIVE=0"
+        return
+    try:
+        spec = importlib.util.find_spec(_MODULE)
+    except (ImportError, ValueError) as err:
+        spec, _WHY_NOT = None, f"{_MODULE}: {err}"
+    if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+        _WHY_NOT = _WHY_NOT or f"{_MODULE} is not built (pip install -e . compiles it; see setup.py)"
+        return
+    try:
+        lib = ctypes.CDLL(spec.origin)
+    except OSError as err:
+        _WHY_NOT = f"cannot load {spec.origin}: {err}"
+        return
+    if lib.rj_abi_version() != _ABI_VERSION:
+        _WHY_NOT = f"{spec.origin} has ABI {lib.rj_abi_version()}, expected {_ABI_VERSION}: rebuild it"
+        return
+    if lib.rj_tile_size() != TILE_SIZE:
+        _WHY_NOT = f"the library is built for {lib.rj_tile_size()}-pixel tiles, TILE_SIZE is {TILE_SIZE}"
+        return
+    p, i64, i32, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int32, ctypes.c_float
+    common = [p, p, p, p, p, i64, p, p, i64, i64, i32, i32, i32, f32, f32, f32]
+    lib.rj_composite_fwd.argtypes = common + [p, p]
+    lib.rj_composite_fwd.restype = ctypes.c_int
+    lib.rj_composite_bwd.argtypes = common + [p] * 8
+    lib.rj_composite_bwd.restype = ctypes.c_int
+    lib.rj_isa.restype = ctypes.c_char_p
+    lib.rj_set_isa.argtypes = [ctypes.c_int]
+    lib.rj_set_num_threads.argtypes = [ctypes.c_int]
+    lib.rj_set_num_threads.restype = None
+    _LIB = lib
+
+
+_load()
+
+
+def available() -> bool:
+    """True when the native kernel is built, loads, and is not turned off by ROSEJAX_NATIVE=0."""
+    return _LIB is not None
+
+
+_ISAS = ("base", "avx2", "avx512")
+
+
+def info() -> dict:
+    """What the library is: its path, the OpenMP threads (0: built without OpenMP), the kernels
+    in use ("base", "avx2" or "avx512": the best the CPU supports, or ROSEJAX_NATIVE_ISA)."""
+    if _LIB is None:
+        return {"available": False, "reason": _WHY_NOT}
+    return {"available": True, "path": _LIB._name, "openmp_threads": _LIB.rj_max_threads(),
+            "isa": _LIB.rj_isa().decode(), "isas_supported": list(_ISAS[: _LIB.rj_isa_supported() + 1])}
+
+
+def set_isa(isa: str) -> str:
+    """Use the "base", "avx2" or "avx512" kernels from now on (at most what the CPU supports;
+    for tests and benchmarks). Returns the kernels now in use."""
+    if _LIB is None:
+        raise RuntimeError(f"the native compositing kernel is not available: {_WHY_NOT}")
+    return _ISAS[_LIB.rj_set_isa(_ISAS.index(isa))]
+
+
+def _set_threads(n: int) -> None:
+    """OpenMP threads of the native calls made from the calling thread (tests only: the
+    callbacks of jitted code run on XLA's threads, which OMP_NUM_THREADS governs)."""
+    _LIB.rj_set_num_threads(int(n))
+
+
+# ----------------------------------------------------------------------------------------------
+# host side
+
+def _f32(x) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
+def _i32(x) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.int32)
+
+
+def _scene_args(means2d, conics, opac, values, ids, start, count, width, height):
+    arrs = (_f32(means2d), _f32(conics), _f32(opac), _f32(values), _i32(ids), _i32(start), _i32(count))
+    m, c, o, v, i, s, k = arrs
+    n, ch = v.shape
+    ptr = lambda a: a.ctypes.data  # noqa: E731
+    args = (ptr(m), ptr(c), ptr(o), ptr(v), ptr(i), i.shape[0], ptr(s), ptr(k), s.shape[0], n, ch,
+            width, height, _AMAX, _AMIN, _TMIN)
+    return args, arrs  # keep the arrays alive while the pointers are in use
+
+
+def _check(rc: int, what: str) -> None:
+    if rc:
+        reason = {1: "bad sizes", 2: "tile_start / tile_count do not match the image's tile grid",
+                  3: "out of memory"}.get(rc, f"error {rc}")
+        raise RuntimeError(f"native {what}: {reason}")
+
+
+def _fwd_host(means2d, conics, opac, values, ids, start, count, *, width, height):
+    args, keep = _scene_args(means2d, conics, opac, values, ids, start, count, width, height)
+    ch = keep[3].shape[1]
+    acc = np.empty((height, width, ch), np.float32)
+    t_final = np.empty((height, width), np.float32)
+    _check(_LIB.rj_composite_fwd(*args, acc.ctypes.data, t_final.ctypes.data), "composite forward")
+    return acc, t_final
+
+
+def _bwd_host(means2d, conics, opac, values, ids, start, count, acc, t_final, g_acc, g_t, *, width, height):
+    args, keep = _scene_args(means2d, conics, opac, values, ids, start, count, width, height)
+    n, ch = keep[3].shape
+    extra = (_f32(acc), _f32(t_final), _f32(g_acc), _f32(g_t))
+    out = (np.empty((n, 2), np.float32), np.empty((n, 3), np.float32), np.empty((n,), np.float32),
+           np.empty((n, ch), np.float32))
+    _check(_LIB.rj_composite_bwd(*args, *(a.ctypes.data for a in extra), *(a.ctypes.data for a in out)),
+           "composite backward")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# JAX side
+
+def _fwd_call(means2d, conics, opac, values, bins: TileBins, width: int, height: int):
+    ch = values.shape[1]
+    shapes = (jax.ShapeDtypeStruct((height, width, ch), jnp.float32),
+              jax.ShapeDtypeStruct((height, width), jnp.float32))
+    fn = functools.partial(_fwd_host, width=width, height=height)
+    return jax.pure_callback(fn, shapes, means2d, conics, opac, values, bins.gaussian_ids, bins.tile_start,
+                             bins.tile_count, vmap_method="sequential")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _composite(means2d, conics, opac, values, bins: TileBins, width: int, height: int):
+    return _fwd_call(means2d, conics, opac, values, bins, width, height)
+
+
+def _composite_fwd(means2d, conics, opac, values, bins, width, height):
+    acc, t_final = _fwd_call(means2d, conics, opac, values, bins, width, height)
+    return (acc, t_final), (means2d, conics, opac, values, bins, acc, t_final)
+
+
+def _composite_bwd(width, height, res, cts):
+    means2d, conics, opac, values, bins, acc, t_final = res
+    g_acc, g_t = cts
+    n, ch = values.shape
+    shapes = (jax.ShapeDtypeStruct((n, 2), jnp.float32), jax.ShapeDtypeStruct((n, 3), jnp.float32),
+              jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((n, ch), jnp.float32))
+    fn = functools.partial(_bwd_host, width=width, height=height)
+    gm, gc, go, gv = jax.pure_callback(
+        fn, shapes, means2d, conics, opac, values, bins.gaussian_ids, bins.tile_start, bins.tile_count,
+        acc, t_final, jnp.asarray(g_acc, jnp.float32), jnp.asarray(g_t, jnp.float32), vmap_method="sequential")
+    return gm, gc, go, gv, None  # the integer bins get no cotangent
+
+
+_composite.defvjp(_composite_fwd, _composite_bwd)
+
+
+def composite_native(means2d, conics, opac, values, bins: TileBins, width: int, height: int):
+    """``rasterize.composite`` computed by the native kernel (CPU only; float32).
+
+    Returns the accumulated values (H, W, Ch) = sum_i w_i v_i and the final transmittance (H, W).
+    """
+    if _LIB is None:
+        raise RuntimeError(f"the native compositing kernel is not available: {_WHY_NOT}")
+    ntx, nty = tile_grid(width, height)
+    if bins.tile_start.shape != (ntx * nty,) or bins.tile_count.shape != (ntx * nty,):
+        raise ValueError(f"bins have {bins.tile_start.shape[0]} tiles, a {width}x{height} image has {ntx * nty}")
+    n, ch = values.shape
+    dtype = jnp.result_type(means2d, conics, opac, values)  # float64 under x64: cast back at the end
+    if n == 0:
+        return jnp.zeros((height, width, ch), dtype), jnp.ones((height, width), dtype)
+    if ch == 0:  # nothing to accumulate: the kernel wants at least one channel
+        return composite(means2d, conics, opac, values, bins, width, height)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+    bins = TileBins(i32(bins.gaussian_ids), i32(bins.tile_start), i32(bins.tile_count), i32(bins.n_intersections))
+    acc, t_final = _composite(f32(means2d), f32(conics), f32(opac), f32(values), bins, width, height)
+    return acc.astype(dtype), t_final.astype(dtype)
+
+
+def composite_auto(means2d, conics, opac, values, bins: TileBins, width: int, height: int):
+    """The native kernel on the CPU when it is available, ``rasterize.composite`` elsewhere."""
+    if values.shape[0] == 0:  # (rasterize.composite cannot gather from empty arrays)
+        dtype = jnp.result_type(means2d, conics, opac, values)
+        return jnp.zeros((height, width, values.shape[1]), dtype), jnp.ones((height, width), dtype)
+    if _LIB is None or values.shape[1] == 0:
+        return composite(means2d, conics, opac, values, bins, width, height)
+    return jax.lax.platform_dependent(
+        means2d, conics, opac, values, bins,
+        cpu=lambda *a: composite_native(*a, width, height),
+        default=lambda *a: composite(*a, width, height),
+    )
