@@ -132,7 +132,7 @@ def test_depth_consistent_between_frames():
     smooth = (np.max(taps, 0) / np.min(taps, 0) < 1.01) & ~dyn  # no depth edge between the taps
     d = (taps[0] * (1 - fu) + taps[1] * fu) * (1 - fv) + (taps[2] * (1 - fu) + taps[3] * fu) * fv
     rel = (d - z) / z
-    rel, z_s = rel[smooth], z[smooth]
+    rel = rel[smooth]
     assert rel.size > 0.25 * sel.sum()  # low resolution: many pixels straddle depth edges
     occluded = rel < -0.01  # seen in i, hidden behind something nearer in j
     assert occluded.mean() < 0.05

@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.errors import InputError
-from rosejax.render.project import Projected, footprint_extent, project
+from rosejax.render.project import footprint_extent, project
 from rosejax.render import native
 from rosejax.render.rasterize import bin_gaussians, count_intersections
 from rosejax.types import Camera, Gaussians
@@ -35,7 +35,7 @@ def _projected_extent(gaussians, world_to_camera, camera):
     return proj, footprint_extent(proj)
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def required_capacity(gaussians: Gaussians, world_to_camera: Float[Array, "4 4"], camera: Camera) -> Int[Array, ""]:
     """Number of (Gaussian, tile) intersections ``render`` needs for this view."""
     proj, ext = _projected_extent(gaussians, world_to_camera, camera)

@@ -24,7 +24,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from rosejax.constants import (ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, PARALLEL_STREAMS, TILE_GROUP, TILE_SIZE,
                                TRANSMITTANCE_MIN)
