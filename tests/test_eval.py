@@ -61,8 +61,7 @@ def _one_line_error(capsys, argv) -> str:
 def test_ate_matches_frozen_evo(case, run):
     _, _, gt_arg, est_arg, *_ = run["command"].split()
     gt_path = _resolve(gt_arg)
-    if not gt_path.is_file():
-        pytest.skip(f"{gt_path} not available")
+    assert gt_path.is_file(), f"{gt_path} missing: the suite needs ../shared/data beside the clone (README)"
     gt, est = read_tum_trajectory(gt_path), read_tum_trajectory(_resolve(est_arg))
     md = run["max_diff"] if run["max_diff"] is not None else 0.01  # evo's default
     res = compute_ate(gt, est, align=run["align"], max_diff=md)
