@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from rosejax.geometry.warp import backproject
 from rosejax.losses import weighted_l1
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.types import Camera, Gaussians
@@ -56,7 +57,7 @@ def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int =
         keep = ~bad[v, u] & (dep[v, u] > 0) & np.isfinite(dep[v, u])
         u, v = u[keep], v[keep]
         z = dep[v, u]
-        cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+        cam = np.asarray(backproject(np.stack([u, v], -1).astype(np.float32), z, K))
         pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
         cols.append(img[v, u] / 255.0)
         sizes.append(z / K[0, 0] * stride * SEED_SIZE_FACTOR)

@@ -12,6 +12,7 @@ import trimesh
 from skimage.measure import marching_cubes
 
 from rosejax.errors import InputError
+from rosejax.geometry.warp import backproject
 
 #: truncation distance in voxels when none is given (KinectFusion-style, a few voxels)
 DEFAULT_TRUNCATION_VOXELS: float = 4.0
@@ -26,7 +27,7 @@ def _backproject(depth, K, c2w, stride=4):
     z = depth[v, u]
     ok = np.isfinite(z) & (z > 0)
     u, v, z = u[ok], v[ok], z[ok]
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    cam = np.asarray(backproject(np.stack([u, v], -1).astype(np.float32), z, K), np.float64)
     return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 

@@ -66,11 +66,9 @@ def render_with_capacity(
     bins = bin_gaussians(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
     d = gaussians.features.shape[1]
     values = jnp.concatenate([gaussians.colors, proj.depths[:, None], gaussians.features], axis=1)
-    if gaussians.means.shape[0] == 0:  # nothing to composite (shapes are static, so is this test)
-        acc, t_final = jnp.zeros((h, w, values.shape[1]), jnp.float32), jnp.ones((h, w), jnp.float32)
-    else:
-        # C kernel on the CPU when it was built (ROSEJAX_NATIVE=0 turns it off), pure JAX elsewhere
-        acc, t_final = native.composite_auto(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
+    # C kernel on the CPU when it was built (ROSEJAX_NATIVE=0 turns it off), pure JAX elsewhere;
+    # an empty map is handled there too
+    acc, t_final = native.composite_auto(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
     color = acc[..., :3]
     if background is not None:
         color = color + t_final[..., None] * jnp.asarray(background, jnp.float32)
