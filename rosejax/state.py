@@ -14,8 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from rosejax.constants import NEAR_PLANE
 from rosejax.types import Camera, Gaussians
 
+#: Gaussians are rendered when their centre is within this multiple of the half field of view
+FRUSTUM_MARGIN: float = 1.3
 #: opacity logit of inactive slots: sigmoid(-30) ~ 1e-13, far below the 1/255 alpha floor
 INACTIVE_LOGIT: float = -30.0
 
@@ -23,23 +26,54 @@ INACTIVE_LOGIT: float = -30.0
 class GaussianPool(eqx.Module):
     gaussians: Gaussians  # capacity M rows
     active: Bool[Array, " M"]
+    #: frame index of the keyframe that spawned each Gaussian (-1: none): when a bundle
+    #: adjustment moves that keyframe, its Gaussians move rigidly with it
+    anchor: Int[Array, " M"]
+
+    def with_gaussians(self, g: Gaussians) -> "GaussianPool":
+        return GaussianPool(g, self.active, self.anchor)
+
+    def with_active(self, active) -> "GaussianPool":
+        return GaussianPool(self.gaussians, active, self.anchor)
 
     @property
     def capacity(self) -> int:
         return self.active.shape[0]
 
-    def renderable(self) -> Gaussians:
-        """The Gaussians with inactive rows made invisible (and gradient-free)."""
-        g = self.gaussians
-        logits = jnp.where(self.active, g.opacity_logits, INACTIVE_LOGIT)
-        return eqx.tree_at(lambda x: x.opacity_logits, g, logits)
+    def renderable(self, w2c=None, camera: Camera | None = None) -> Gaussians:
+        """The Gaussians with inactive rows made invisible (and gradient-free).
+
+        With a pose and camera, Gaussians whose centre lies outside the view frustum widened by
+        FRUSTUM_MARGIN are hidden too: the EWA linearisation at the mean is meaningless for a
+        centre far off-axis and close to the camera (a 2 cm Gaussian 5 cm beside the lens
+        projects onto the whole image), which is why 3DGS limits the same ratio to 1.3.
+        """
+        return renderable(self.gaussians, self.active, w2c, camera)
+
+
+def renderable(g: Gaussians, active, w2c=None, camera: Camera | None = None) -> Gaussians:
+    """See :meth:`GaussianPool.renderable` (a function, for gradients w.r.t. ``g``)."""
+    keep = active
+    if w2c is not None:
+        keep = keep & in_frustum(g.means, w2c, camera)
+    logits = jnp.where(keep, g.opacity_logits, INACTIVE_LOGIT)
+    return eqx.tree_at(lambda x: x.opacity_logits, g, logits)
+
+
+def in_frustum(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], camera: Camera) -> Bool[Array, " M"]:
+    """Centres in front of the camera and within FRUSTUM_MARGIN x the half field of view."""
+    p = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = jnp.maximum(p[:, 2], 1e-9)
+    lim_x = FRUSTUM_MARGIN * 0.5 * camera.width / camera.fx
+    lim_y = FRUSTUM_MARGIN * 0.5 * camera.height / camera.fy
+    return (p[:, 2] > NEAR_PLANE) & (jnp.abs(p[:, 0] / z) <= lim_x) & (jnp.abs(p[:, 1] / z) <= lim_y)
 
 
 def empty_pool(capacity: int, feature_dim: int) -> GaussianPool:
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
     g = Gaussians(z(capacity, 3), z(capacity, 3), jnp.tile(jnp.array([[1.0, 0, 0, 0]]), (capacity, 1)),
                   jnp.full((capacity,), INACTIVE_LOGIT), z(capacity, 3), z(capacity, feature_dim))
-    return GaussianPool(g, jnp.zeros(capacity, bool))
+    return GaussianPool(g, jnp.zeros(capacity, bool), jnp.full(capacity, -1, jnp.int32))
 
 
 def grow(pool: GaussianPool, min_capacity: int) -> GaussianPool:
@@ -51,11 +85,12 @@ def grow(pool: GaussianPool, min_capacity: int) -> GaussianPool:
         return pool
     extra = empty_pool(cap - pool.capacity, pool.gaussians.features.shape[1])
     cat = lambda a, b: jnp.concatenate([a, b])  # noqa: E731
-    return GaussianPool(jax.tree_util.tree_map(cat, pool.gaussians, extra.gaussians), cat(pool.active, extra.active))
+    return GaussianPool(jax.tree_util.tree_map(cat, pool.gaussians, extra.gaussians), cat(pool.active, extra.active),
+                        cat(pool.anchor, extra.anchor))
 
 
 @jax.jit
-def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""]) -> GaussianPool:
+def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""], anchor=-1) -> GaussianPool:
     """Write the first ``n_new`` rows of ``new`` into the first free slots (stable order)."""
     free_rank = jnp.cumsum(~pool.active) - 1  # rank of each free slot
     src = jnp.where(~pool.active & (free_rank < n_new), free_rank, -1)  # row of `new` per slot
@@ -63,7 +98,7 @@ def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""]) -> Gaussi
     idx = jnp.maximum(src, 0)
     g = jax.tree_util.tree_map(
         lambda old, add: jnp.where(take.reshape((-1,) + (1,) * (old.ndim - 1)), add[idx], old), pool.gaussians, new)
-    return GaussianPool(g, pool.active | take)
+    return GaussianPool(g, pool.active | take, jnp.where(take, jnp.int32(anchor), pool.anchor))
 
 
 def add_gaussians(pool: GaussianPool, new: Gaussians) -> GaussianPool:
@@ -80,7 +115,7 @@ def add_gaussians(pool: GaussianPool, new: Gaussians) -> GaussianPool:
 
 
 def remove_gaussians(pool: GaussianPool, remove: Bool[Array, " M"]) -> GaussianPool:
-    return GaussianPool(pool.gaussians, pool.active & ~remove)
+    return pool.with_active(pool.active & ~remove)
 
 
 class KeyframeRing(eqx.Module):
@@ -136,9 +171,11 @@ class SlamState(eqx.Module):
     affine: Float[Array, "F 2"]  # per-frame exposure (log gain, bias)
     keyframes: KeyframeRing
     n_frames: Int[Array, ""]
+    depth_scale: Float[Array, ""]  # typical scene depth (the monocular gauge): sets tracking step sizes
 
 
-def init_state(camera: Camera, n_frames: int, ring_size: int, feature_dim: int, capacity: int = 1 << 14) -> SlamState:
+def init_state(camera: Camera, n_frames: int, ring_size: int, feature_dim: int, capacity: int = 1 << 14,
+               depth_scale: float = 1.0) -> SlamState:
     return SlamState(
         pool=empty_pool(capacity, feature_dim),
         camera=camera,
@@ -146,6 +183,7 @@ def init_state(camera: Camera, n_frames: int, ring_size: int, feature_dim: int, 
         affine=jnp.zeros((n_frames, 2), jnp.float32),
         keyframes=empty_ring(ring_size, camera.width, camera.height),
         n_frames=jnp.int32(0),
+        depth_scale=jnp.float32(depth_scale),
     )
 
 

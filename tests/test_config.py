@@ -3,15 +3,28 @@ import yaml
 
 from rosejax.config import defaults, load_config, save_config
 from rosejax.errors import InputError
-from rosejax.mapping import MappingConfig
-from rosejax.tracking import TrackingConfig
+from rosejax.pipeline import step_params, validate_config
 
 
-def test_defaults_match_the_dataclasses():
+def test_defaults_reach_the_step_parameters():
     d = defaults()
-    t = TrackingConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["tracking"].items()})
-    assert t == TrackingConfig()
-    assert MappingConfig(**d["mapping"]) == MappingConfig()
+    validate_config(d)
+    sp, rp = step_params(d)
+    assert sp.tracking.levels == tuple(d["tracking"]["levels"]) and sp.tracking.iters == tuple(d["tracking"]["iters"])
+    assert sp.tracking.tau_sil == d["tracking"]["tau_sil"] and sp.w_depth == d["mapping"]["w_depth"]
+    assert sp.seed_stride == d["mapping"]["seed_stride"] and rp.refine_poses == d["refine"]["poses"]
+    changed = load_config(None, ["mapping.seed_stride=3", "refine.poses=true"])
+    sp2, rp2 = step_params(changed)
+    assert sp2.seed_stride == 3 and rp2.refine_poses
+
+
+@pytest.mark.parametrize("override, key", [("keyframes.ring_size=1", "keyframes.ring_size"),
+                                           ("tracking.lr_rotation=5.0", "tracking.lr_rotation"),
+                                           ("prior.depth=lidar", "prior.depth"),
+                                           ("data.size=[0,240]", "data.size")])
+def test_absurd_values_are_named(override, key):
+    with pytest.raises(InputError, match=key):
+        validate_config(load_config(None, [override]))
 
 
 def test_inherit_from_and_overrides(tmp_path):

@@ -1154,3 +1154,80 @@ def initialize_from_video(frames: Sequence[np.ndarray], K: np.ndarray | None = N
         K = est.K
     res = initialize_two_view(frames[first], frames[second], K, preset=preset, scale=scale)
     return second, res, est
+
+
+# --- keyframe bundle adjustment (poses given) ------------------------------------------------
+
+
+def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span: int, *,
+                   preset: str = flowmod.DEFAULT_PRESET, max_points: int = STAR_POINTS,
+                   seed: int = epipolar.RNG_SEED) -> list[Star]:
+    """Stars of a keyframe sequence: keyframe i as reference, the next ``span`` keyframes as
+    views (direct flows, so tracks do not drift). images[i] is keyframe frame_ids[i]."""
+    dis = flowmod.make_dis(preset)
+    observations = {}
+    for a in range(len(images)):
+        for b in range(a + 1, min(len(images), a + span + 1)):
+            try:
+                geo = pair_geometry(images[a], images[b], (frame_ids[a], frame_ids[b]), preset=preset, dis=dis)
+            except InputError:
+                continue
+            observations[(frame_ids[a], frame_ids[b])] = (*pair_observations(geo), geo.fundamental.F)
+    return build_stars(observations, max_points, seed)
+
+
+def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: np.ndarray,
+                        K: np.ndarray, *, fix_focal: bool = True, loss_scale: float = REFINE_LOSS_SCALE_PX,
+                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        focal_range_w: tuple[float, float] = FOCAL_RANGE_W):
+    """Bundle adjustment of the world-to-camera poses w2c0 (F, 4, 4) of frames ``frame_ids``
+    (and of f unless fixed) from stars over those frames, starting from the given poses.
+
+    The gauge is the first frame's pose and the largest translation coordinate of the frame
+    furthest from it (so the scale stays that of w2c0). K may have fx != fy and any principal
+    point: pixel rows are rescaled by fx / fy so that one focal describes both axes.
+    Returns (w2c (F, 4, 4), K (3, 3), rms px, observations used).
+    """
+    w2c0 = np.asarray(w2c0, np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    node = {int(f): k for k, f in enumerate(frame_ids)}
+    kept = [s for s in stars if s.ref in node and all(v in node for v in s.views)]
+    if not kept:
+        raise InputError("bundle adjustment: no star over the given frames")
+    V = max(len(s.views) for s in kept)
+    S = -(-len(kept) // STAR_BUCKET) * STAR_BUCKET
+    N = -(-max(max(len(s.pts) for s in kept), STAR_POINTS) // POINT_BUCKET) * POINT_BUCKET
+    pts, obs, mask = np.zeros((S, N, 2)), np.zeros((S, V, N, 2)), np.zeros((S, V, N), bool)
+    refs, view_nodes = np.zeros(S, int), np.zeros((S, V), int)
+    ry = fx / fy
+    for s, star in enumerate(kept):
+        n_pts, n_v = len(star.pts), len(star.views)
+        p = star.pts.copy()
+        p[:, 1] = cy + (p[:, 1] - cy) * ry
+        o = star.obs.copy()
+        o[..., 1] = cy + (o[..., 1] - cy) * ry
+        pts[s, :n_pts], obs[s, :n_v, :n_pts], mask[s, :n_v, :n_pts] = p, o, star.mask
+        refs[s] = node[star.ref]
+        view_nodes[s] = [node[v] for v in star.views] + [node[star.ref]] * (V - n_v)
+    R0, t0 = w2c0[:, :3, :3], w2c0[:, :3, 3]
+    free = np.ones(1 + 6 * len(frame_ids), bool)
+    free[0] = not fix_focal
+    free[1:7] = False
+    rel = t0 - np.einsum("kij,j->ki", R0 @ R0[0].T, t0[0])  # translation relative to frame 0
+    far = int(np.argmax(np.linalg.norm(rel, axis=1)))
+    if far != 0:
+        free[4 + 6 * far + int(np.argmax(np.abs(t0[far])))] = False
+    prob = _Problem(pts, obs, mask, refs, view_nodes, R0, t0, free)
+    width = 2 * cx + 1
+    bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
+    x = np.zeros(free.size)
+    x[0] = math.log(fx)
+    x, used, _, r = _solve(prob, (cx, cy), x, bounds, loss_scale, outlier_px, max_iters)
+    R, t = _node_pose(x[1:].reshape(-1, 6), R0, t0)
+    w2c = np.tile(np.eye(4), (len(frame_ids), 1, 1))
+    w2c[:, :3, :3], w2c[:, :3, 3] = R, t
+    f = math.exp(x[0])
+    K_new = np.array([[f, 0, cx], [0, f / ry, cy], [0, 0, 1.0]])
+    n_obs = int(used.sum())
+    rms = math.sqrt(float((r ** 2).sum()) / max(n_obs, 1) / 2)
+    return w2c, K_new, rms, n_obs

@@ -1,0 +1,158 @@
+"""Host-side front end of the SLAM loop: optical flow, the pose guess, keyframe decisions and
+the keyframe pseudo-depth.
+
+These run on the host (numpy / OpenCV), outside the jitted ``slam_step``, because they are
+OpenCV calls (DIS flow, RANSAC PnP) with data-dependent control flow and no JAX equivalent;
+their results enter the step as plain arrays.
+
+Pose guess: flow from the reference keyframe to the frame gives 2D-2D matches; the keyframe's
+pseudo-depth lifts them to 3D, and PnP with RANSAC gives the frame's pose relative to the
+keyframe. The photometric tracking of the step then refines it against the map; when PnP fails
+(too few inliers), the constant-velocity guess is used and the log says so.
+
+Keyframe pseudo-depth D~ (a small depth filter): the previous keyframe's depth is carried into
+the new keyframe along the backward flow and transformed by the tracked relative pose, then
+fused, weighted, with the depth triangulated from that flow (confidence W from parallax and the
+forward-backward check); the fused weight is kept per pixel (capped) so that older evidence
+does not freeze the estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.geometry import flow as flowmod
+from rosejax.geometry.twoview import depth_confidence, triangulate_flow
+
+#: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates)
+PNP_STRIDE: int = 4
+#: RANSAC reprojection threshold of PnP (px at the working resolution)
+PNP_THRESHOLD_PX: float = 1.0
+PNP_RANSAC_ITERS: int = 100
+#: fewest PnP inliers for a pose guess to count (else: constant velocity, logged)
+PNP_MIN_INLIERS: int = 60
+#: keyframe depth weight at which a pixel is used for PnP / seeding
+DEPTH_MIN_WEIGHT: float = 0.3
+#: cap on the weight carried from the previous keyframe (in units of one good triangulation)
+DEPTH_CARRY_CAP: float = 2.0
+#: triangulated and carried depths further apart than this (relative) are not averaged
+FUSE_MAX_RELATIVE_DIFF: float = 0.2
+#: plausible depths as multiples of the keyframe's median depth
+DEPTH_RANGE: tuple[float, float] = (0.2, 8.0)
+#: forward-backward threshold (px) of the triangulation confidence (as in the initialisation)
+TRI_FB_THRESHOLD_PX: float = 2.0
+
+
+@dataclass(frozen=True)
+class PoseGuess:
+    T_rt: np.ndarray  # (4, 4) reference-keyframe camera -> frame camera
+    inliers: int
+    ok: bool
+
+
+def _lift(depth: np.ndarray, uu: np.ndarray, vv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    z = depth[vv, uu]
+    return np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
+def _pose(rvec, tvec) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = np.asarray(tvec).reshape(3)
+    return T
+
+
+def pnp_guess(depth: np.ndarray, weight: np.ndarray, flow: flowmod.FlowResult, K: np.ndarray,
+              T_init: np.ndarray) -> PoseGuess:
+    """Pose of a frame relative to its reference keyframe from keyframe->frame flow and the
+    keyframe's depth (H, W) with weight (H, W). T_init: the fallback (constant velocity)."""
+    usable = flow.valid & (weight >= DEPTH_MIN_WEIGHT) & (depth > 0)
+    vv, uu = np.nonzero(usable[::PNP_STRIDE, ::PNP_STRIDE])
+    vv, uu = vv * PNP_STRIDE, uu * PNP_STRIDE
+    if len(uu) < PNP_MIN_INLIERS:
+        return PoseGuess(T_init, 0, False)
+    X = _lift(depth, uu, vv, K).astype(np.float64)
+    x = (np.stack([uu, vv], -1) + flow.flow[vv, uu]).astype(np.float64)
+    rvec0 = cv2.Rodrigues(T_init[:3, :3])[0]
+    tvec0 = T_init[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        X, x, K, None, rvec=rvec0, tvec=tvec0, useExtrinsicGuess=True,
+        iterationsCount=PNP_RANSAC_ITERS, reprojectionError=PNP_THRESHOLD_PX,
+        flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inl is None or len(inl) < PNP_MIN_INLIERS:
+        return PoseGuess(T_init, 0 if inl is None else len(inl), False)
+    idx = inl[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx], x[idx], K, None, rvec, tvec)
+    T = _pose(rvec, tvec)
+    if not np.all(np.isfinite(T)):
+        return PoseGuess(T_init, 0, False)
+    return PoseGuess(T, len(idx), True)
+
+
+def median_flow(flow: flowmod.FlowResult) -> float:
+    """Median flow magnitude (px) over fb-consistent pixels (inf when none is consistent)."""
+    if not flow.valid.any():
+        return float("inf")
+    return float(np.median(np.linalg.norm(flow.flow[flow.valid], axis=-1)))
+
+
+def fuse_keyframe_depth(prev_depth: np.ndarray, prev_weight: np.ndarray, flow: flowmod.FlowResult,
+                        T_pn: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pseudo-depth (H, W) and weight (H, W) of a new keyframe n from the previous keyframe p.
+
+    flow: p -> n with its backward flow n -> p; T_pn: camera p -> camera n (tracked).
+    """
+    h, w = prev_depth.shape
+    grid = flowmod.pixel_grid(h, w)
+    Kj = jnp.asarray(K, jnp.float32)
+    T_np = np.linalg.inv(T_pn)
+    d_tri, angle, front = triangulate_flow(jnp.asarray(flow.flow_bw), Kj, Kj, jnp.asarray(T_np, jnp.float32))
+    _, bconf = flowmod.fb_confidence(flowmod.fb_error(flow.flow_bw, flow.flow), TRI_FB_THRESHOLD_PX)
+    w_tri = np.asarray(depth_confidence(angle, front, jnp.asarray(bconf), jnp.zeros((h, w))))
+    d_tri = np.asarray(d_tri)
+    w_tri = np.where(np.isfinite(d_tri) & (d_tri > 0), w_tri, 0.0)
+    # carry the previous estimate: sample it where the new pixel came from, move it into n
+    coords = grid + flow.flow_bw
+    d_prev = flowmod.sample_bilinear(prev_depth.astype(np.float32), coords)
+    w_prev = flowmod.sample_bilinear(prev_weight.astype(np.float32), coords)
+    X = _lift_dense(d_prev, coords, K)
+    z_carry = X @ T_pn[2, :3] + T_pn[2, 3]
+    carried = (d_prev > 0) & (z_carry > 0) & (bconf > 0)
+    w_carry = np.where(carried, np.minimum(w_prev, DEPTH_CARRY_CAP), 0.0)
+    # where both exist and disagree, the better-supported one wins (a flow outlier must not be
+    # averaged into a good estimate) and its weight is reduced by the other's
+    both = (w_carry > 0) & (w_tri > 0)
+    clash = both & (np.abs(d_tri - z_carry) > FUSE_MAX_RELATIVE_DIFF * np.maximum(z_carry, 1e-9))
+    keep_tri = clash & (w_tri > w_carry)
+    w_tri, w_carry = (np.where(clash, np.where(keep_tri, w_tri - w_carry, 0.0), w_tri),
+                      np.where(clash, np.where(keep_tri, 0.0, w_carry - w_tri), w_carry))
+    total = w_carry + w_tri
+    fused = (w_carry * np.where(carried, z_carry, 0.0) + w_tri * np.where(w_tri > 0, d_tri, 0.0))
+    depth = np.where(total > 0, fused / np.maximum(total, 1e-12), 0.0)
+    return plausible_depth(depth, total)
+
+
+def plausible_depth(depth: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop depths far outside the keyframe's range (DEPTH_RANGE x its median): triangulation
+    blunders (near-zero parallax denominators, flow errors next to the camera)."""
+    good = weight >= DEPTH_MIN_WEIGHT
+    if good.any():
+        med = float(np.median(depth[good]))
+        out = (depth < DEPTH_RANGE[0] * med) | (depth > DEPTH_RANGE[1] * med)
+        depth, weight = np.where(out, 0.0, depth), np.where(out, 0.0, weight)
+    return depth.astype(np.float32), weight.astype(np.float32)
+
+
+def _lift_dense(depth: np.ndarray, coords: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) depth at (H, W, 2) pixel coordinates -> (H, W, 3) camera points."""
+    return np.stack([(coords[..., 0] - K[0, 2]) / K[0, 0] * depth,
+                     (coords[..., 1] - K[1, 2]) / K[1, 1] * depth, depth], -1)
+
+
+def confidence_from_weight(weight: np.ndarray) -> np.ndarray:
+    """Fused weight (0 .. ~3) -> confidence W in [0, 1) for the losses."""
+    return (1.0 - np.exp(-np.asarray(weight, np.float32))).astype(np.float32)

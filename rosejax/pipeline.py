@@ -1,0 +1,478 @@
+"""The host loop of ``python -m rosejax.run``: I/O, initialisation, flow and keyframe decisions
+around the jitted :func:`rosejax.slam.slam_step`, the global refinement, and the outputs.
+
+Host-side (and why): reading and resizing frames (files); OpenCV DIS flow and RANSAC PnP (no
+JAX equivalent); the keyframe decision and the keyframe pseudo-depth (data-dependent control
+flow on flow statistics); growing the Gaussian capacity and the intersection buffer (they change
+array shapes, i.e. re-compile); writing outputs. Everything that touches the map is in the step.
+Deterministic: fixed RANSAC seeds, PRNG keys derived from the frame index, a seeded shuffle in
+the refinement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax import frontend
+from rosejax.errors import InputError
+from rosejax.geometry import flow as flowmod
+from rosejax.geometry import twoview
+from rosejax.io import Sequence, Trajectory, open_sequence
+from rosejax.io.images import read_depth
+from rosejax.refine import RefineParams, Views, refine_global
+from rosejax.render import capacity_for, render_with_capacity, required_capacity
+from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
+from rosejax.state import GaussianPool, grow, init_state
+from rosejax.tracking import TrackingConfig, pyramid_targets
+from rosejax.types import Camera
+
+#: the keyframe flow threshold and other pixel quantities of the config are given for a
+#: 320-pixel-wide image and scale with the working width
+REFERENCE_WIDTH: int = 320
+#: files in SEQ_DIR/depth_prior/ (see README "Depth priors")
+DEPTH_PRIOR_DIR: str = "depth_prior"
+#: a tracking step whose loss exceeds this multiple of the running median is reported
+LOSS_ALARM_FACTOR: float = 3.0
+
+
+@dataclass
+class RunResult:
+    sequence: Sequence
+    camera: Camera  # at the working resolution, refined
+    trajectory: Trajectory  # every frame that was read, camera-to-world
+    frame_ok: np.ndarray  # (N,) bool: frame read and tracked
+    keyframes: list[int]
+    pool: GaussianPool
+    kf_depths: np.ndarray  # (K, H, W) rendered depth of the final map at each keyframe
+    kf_c2w: np.ndarray  # (K, 4, 4)
+    mode: str  # monocular / RGB-D / depth prior
+    focal_source: str
+    timings: dict = field(default_factory=dict)
+    log_lines: list = field(default_factory=list)
+    masks: dict = field(default_factory=dict)  # frame index -> (H, W) bool dynamic (working res)
+    capacity: int = 0
+    failures: list = field(default_factory=list)
+
+
+def step_params(cfg: dict) -> tuple[StepParams, RefineParams]:
+    t, m, r = cfg["tracking"], cfg["mapping"], cfg["refine"]
+    tracking = TrackingConfig(levels=tuple(int(x) for x in t["levels"]), iters=tuple(int(x) for x in t["iters"]),
+                              lr_rotation=t["lr_rotation"], lr_translation=t["lr_translation"],
+                              lr_exposure=t["lr_exposure"], tau_sil=t["tau_sil"], w_color=t["w_color"],
+                              w_depth=t["w_depth"], w_sem=t["w_sem"], tol=t["tol"])
+    sp = StepParams(tracking=tracking, seed_stride=int(m["seed_stride"]), densify_tau=m["densify_tau"],
+                    densify_depth_ratio=m["densify_depth_ratio"], seed_min_confidence=m["seed_min_confidence"],
+                    lr_means=m["lr_means"], lr_log_scales=m["lr_log_scales"], lr_quats=m["lr_quats"],
+                    lr_opacity_logits=m["lr_opacity_logits"], lr_colors=m["lr_colors"],
+                    lr_features=m["lr_features"], w_depth=m["w_depth"], newest_fraction=m["newest_fraction"],
+                    prune_opacity=m["prune_opacity"], prune_relative_size=m["prune_relative_size"])
+    rp = RefineParams(step=sp, lr_rotation=r["lr_rotation"], lr_translation=r["lr_translation"],
+                      lr_focal=r["lr_focal"], refine_poses=r["poses"], refine_focal=r["focal"])
+    return sp, rp
+
+
+def validate_config(cfg: dict) -> None:
+    """Absurd values -> InputError naming the key."""
+    def need(ok, key, what):
+        if not ok:
+            raise InputError(f"config {key} = {_get(cfg, key)!r}: expected {what}")
+    size = cfg["data"]["size"]
+    need(size is None or (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and 16 <= v <= 8192
+                                                                             for v in size)),
+         "data.size", "[width, height] in pixels (16..8192) or null")
+    need(cfg["prior"]["depth"] in ("flow", "sensor", "files"), "prior.depth", "flow, sensor or files")
+    need(cfg["keyframes"]["flow_px"] > 0, "keyframes.flow_px", "a positive number of pixels")
+    need(cfg["keyframes"]["max_gap"] >= 1, "keyframes.max_gap", "an integer >= 1")
+    need(2 <= cfg["keyframes"]["ring_size"] <= 64, "keyframes.ring_size", "an integer in 2..64")
+    need(cfg["mapping"]["iters"] >= 0 and cfg["mapping"]["init_iters"] >= 0, "mapping.iters", "iterations >= 0")
+    need(1 <= cfg["mapping"]["seed_stride"] <= 64, "mapping.seed_stride", "an integer in 1..64")
+    need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
+    need(cfg["init"]["calib_frames"] >= 2, "init.calib_frames", "an integer >= 2")
+    for key in ("lr_rotation", "lr_translation", "lr_exposure"):
+        v = cfg["tracking"][key]
+        need(math.isfinite(v) and 0 <= v < 1, f"tracking.{key}", "a step size in [0, 1)")
+    for key, v in cfg["mapping"].items():
+        if key.startswith("lr_"):
+            need(math.isfinite(v) and 0 <= v < 1, f"mapping.{key}", "a step size in [0, 1)")
+
+
+def _get(cfg, dotted):
+    node = cfg
+    for k in dotted.split("."):
+        node = node[k]
+    return node
+
+
+class FrameCache:
+    """Frames of the sequence at the working resolution, decoded on demand; unreadable frames
+    are remembered (and logged once) so that the loop can skip them."""
+
+    def __init__(self, seq: Sequence, log):
+        self.seq, self.log = seq, log
+        self._rgb: dict[int, np.ndarray] = {}
+        self.bad: set[int] = set()
+
+    def rgb(self, i: int) -> np.ndarray | None:
+        if i in self.bad:
+            return None
+        if i not in self._rgb:
+            try:
+                img = self.seq.load_rgb(i)
+            except (InputError, OSError, cv2.error) as err:
+                self.bad.add(i)
+                self.log(f"warning: skipping frame {i} ({self.seq.stems[i]}): {err}")
+                return None
+            self._rgb[i] = img
+            if len(self._rgb) > 64:  # a bounded cache: the loop only looks back a few frames
+                self._rgb.pop(next(iter(self._rgb)))
+        return self._rgb[i]
+
+
+def _prior_depth(seq: Sequence, i: int, mode: str, size: tuple[int, int]) -> np.ndarray | None:
+    """Depth prior (H, W) metres-or-units for frame i, or None (sensor: the dataset's depth;
+    files: SEQ_DIR/depth_prior/<stem>.npy or .png)."""
+    if mode == "sensor":
+        d = seq.load_depth(i)
+    else:
+        folder = Path(seq.path) / DEPTH_PRIOR_DIR
+        stem = seq.stems[i]
+        if (folder / f"{stem}.npy").is_file():
+            try:
+                d = np.load(folder / f"{stem}.npy").astype(np.float32)
+            except (OSError, ValueError) as err:
+                raise InputError(f"{folder / (stem + '.npy')}: cannot read depth prior ({err})") from None
+            if d.ndim != 2:
+                raise InputError(f"{folder / (stem + '.npy')}: expected an (H, W) depth array, got shape {d.shape}")
+        elif (folder / f"{stem}.png").is_file():
+            d = read_depth(folder / f"{stem}.png", seq.depth_scale)
+        else:
+            return None
+        if d.shape[::-1] != tuple(size):
+            d = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+    if d is None:
+        return None
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+    return d
+
+
+def _estimate_camera(seq: Sequence, cfg: dict, cache: FrameCache, log) -> tuple[Camera, str]:
+    w, h = seq.size
+    if seq.calibration is not None:
+        c = seq.calibration
+        return Camera(c.fx, c.fy, c.cx, c.cy, w, h), "calibration"
+    # self-calibrate at the native resolution (sharper flow, measured more accurate) then scale
+    n = min(len(seq), int(cfg["init"]["calib_frames"]))
+    native = open_sequence(seq.path, size=None, calibration=None, fps=seq.fps,
+                           format=seq.format) if seq.size != seq.native_size else seq
+    frames = []
+    for i in range(n):
+        try:
+            frames.append(native.load_rgb(i))
+        except (InputError, OSError, cv2.error):
+            continue
+    if len(frames) < 2:
+        raise InputError(f"{seq.path}: fewer than 2 readable frames among the first {n} to self-calibrate from")
+    nw, nh = native.size
+    t0 = time.perf_counter()
+    scale = min(1.0, cfg["init"]["calib_max_width"] / nw)
+    if scale < 1.0:
+        sz = (int(round(nw * scale)), int(round(nh * scale)))
+        frames = [cv2.resize(f, sz, interpolation=cv2.INTER_AREA) for f in frames]
+        nw, nh = sz
+    est = twoview.estimate_focal(frames)
+    f = est.focal
+    log(f"self-calibrated focal {f:.1f} px at {nw}x{nh} from {len(est.pairs)} pairs of the first {len(frames)} "
+        f"frames (BA rms {est.rms_px:.2f} px, {time.perf_counter() - t0:.1f} s)")
+    cx, cy = twoview.principal_point(nw, nh)
+    return Camera(f, f, cx, cy, nw, nh).scaled(w, h), "self-calibrated"
+
+
+def _inputs(rgb_u8, depth, conf, static, camera: Camera, cfg_t: TrackingConfig, w2c_guess, affine, *,
+            track: bool, keyframe: bool, map_iters: int, frame_id: int, timestamp: float, track_depth: bool):
+    rgb = rgb_u8.astype(np.float32) / 255.0
+    levels = []
+    for f in cfg_t.levels:
+        _, tgt = pyramid_targets(rgb, static, depth if track_depth else None, conf if track_depth else None, None,
+                                 camera, f)
+        levels.append(tgt)
+    return StepInputs(levels=tuple(levels), rgb=jnp.asarray(rgb), depth=jnp.asarray(depth), confidence=jnp.asarray(conf),
+                      static=jnp.asarray(static, jnp.float32), w2c_guess=jnp.asarray(w2c_guess, jnp.float32),
+                      affine_guess=jnp.asarray(affine, jnp.float32), track=jnp.bool_(track),
+                      keyframe=jnp.bool_(keyframe), map_iters=jnp.int32(map_iters), frame_id=jnp.int32(frame_id),
+                      timestamp=jnp.float32(timestamp), key=jax.random.PRNGKey(frame_id))
+
+
+class Stepper:
+    """Runs slam_step with the host-side buffer management: keeps enough free Gaussian slots for
+    a keyframe's spawn (doubling the capacity) and doubles the intersection buffer on overflow."""
+
+    def __init__(self, params: StepParams, camera: Camera):
+        self.params = params
+        self.spawn = max_spawn(camera, params)
+
+    def __call__(self, state, inputs: StepInputs, keyframe: bool):
+        if keyframe:
+            n_active = int(jnp.sum(state.pool.active))
+            need = n_active + self.spawn
+            if need > state.pool.capacity:
+                state = eqx.tree_at(lambda s: s.pool, state, grow(state.pool, need))
+        while True:
+            new_state, out = slam_step(state, inputs, self.params)
+            if not bool(out.overflow):
+                return new_state, out
+            self.params = dataclasses.replace(self.params, capacity=self.params.capacity * 2)
+
+
+def _invert(T):
+    return np.linalg.inv(T)
+
+
+def move_anchored(pool: GaussianPool, frame_ids, T_world: np.ndarray) -> GaussianPool:
+    """Move the Gaussians anchored at keyframe frame_ids[k] by the world motion T_world[k]
+    (4, 4): means and orientations (host side, after a bundle adjustment)."""
+    from rosejax.io.trajectory import quat_to_rotmat, rotmat_to_quat
+
+    g = pool.gaussians
+    anchor = np.asarray(pool.anchor)
+    means, quats = np.asarray(g.means, np.float64), np.asarray(g.quats, np.float64)
+    for fid, T in zip(frame_ids, T_world):
+        sel = np.flatnonzero(anchor == fid)
+        if len(sel) == 0:
+            continue
+        means[sel] = means[sel] @ T[:3, :3].T + T[:3, 3]
+        q = quats[sel] / np.maximum(np.linalg.norm(quats[sel], axis=1, keepdims=True), 1e-12)
+        quats[sel] = rotmat_to_quat(T[:3, :3][None] @ quat_to_rotmat(q))
+    g = eqx.tree_at(lambda x: (x.means, x.quats), g, (jnp.asarray(means, jnp.float32), jnp.asarray(quats, jnp.float32)))
+    return pool.with_gaussians(g)
+
+
+def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
+    """The whole job on an opened sequence (see module doc). ``progress(i, n, info)`` is called
+    after every frame."""
+    validate_config(cfg)
+    timings = {"init": 0.0, "flow": 0.0, "step_track": 0.0, "step_map": 0.0, "ba": 0.0, "refine": 0.0}
+    n = len(seq)
+    if n < 2:
+        raise InputError(f"{seq.path}: {n} frame(s); SLAM needs at least 2")
+    mode_cfg = cfg["prior"]["depth"]
+    if mode_cfg == "sensor" and not seq.has_depth:
+        raise InputError(f"{seq.path}: prior.depth=sensor but the sequence has no depth images")
+    if mode_cfg == "files" and not (Path(seq.path) / DEPTH_PRIOR_DIR).is_dir():
+        raise InputError(f"{Path(seq.path) / DEPTH_PRIOR_DIR}: prior.depth=files but the folder does not exist")
+    mode = {"flow": "monocular", "sensor": "RGB-D", "files": "depth prior"}[mode_cfg]
+    t_start = time.perf_counter()
+    cache = FrameCache(seq, log)
+    w, h = seq.size
+    camera, focal_source = _estimate_camera(seq, cfg, cache, log)
+    params, rparams = step_params(cfg)
+    K = np.asarray(camera.K, np.float64)
+    dis = flowmod.make_dis(cfg["flow"]["preset"])
+    px = w / REFERENCE_WIDTH
+
+    # --- the first keyframe: its pseudo-depth from the sensor / prior, or two-view triangulation
+    readable = [i for i in range(n) if cache.rgb(i) is not None] if n <= 2 else None
+    first = next((i for i in range(n) if cache.rgb(i) is not None), None)
+    if first is None or (readable is not None and len(readable) < 2):
+        raise InputError(f"{seq.path}: fewer than 2 readable frames")
+    static_all = np.ones((h, w), np.float32)
+    if mode == "monocular":
+        window = [cache.rgb(i) for i in range(first, min(n, first + cfg["init"]["max_gap"] + 1))]
+        idx = [i for i, im in zip(range(first, n), window) if im is not None]
+        frames = [im for im in window if im is not None]
+        if len(frames) < 2:
+            raise InputError(f"{seq.path}: fewer than 2 readable frames")
+        j_local, _ = twoview.select_second_frame(frames, 0, preset=cfg["flow"]["preset"])
+        init = twoview.initialize_two_view(frames[0], frames[j_local], K, preset=cfg["flow"]["preset"])
+        kf_depth, kf_weight = frontend.plausible_depth(init.depth0, init.conf0.astype(np.float32))
+        log(f"initialised from frames {idx[0]} and {idx[j_local]}: median flow {init.median_flow:.1f} px, "
+            f"F inliers {init.inlier_ratio:.0%}, {np.mean(init.conf0 > 0.5):.0%} of pixels with depth confidence > 0.5")
+        depth_scale = 1.0
+    else:
+        kf_depth = None
+        for i in range(first, n):
+            if cache.rgb(i) is not None:
+                kf_depth = _prior_depth(seq, i, mode_cfg, (w, h))
+                if kf_depth is not None:
+                    first = i
+                    break
+        if kf_depth is None:
+            raise InputError(f"{seq.path}: no frame has a {mode_cfg} depth")
+        kf_weight = np.where(kf_depth > 0, frontend.DEPTH_CARRY_CAP, 0.0).astype(np.float32)
+        depth_scale = float(np.median(kf_depth[kf_depth > 0]))
+    timings["init"] = time.perf_counter() - t_start
+
+    state = init_state(camera, n, int(cfg["keyframes"]["ring_size"]), feature_dim=1,
+                       capacity=capacity_for(max_spawn(camera, params)), depth_scale=depth_scale)
+    stepper = Stepper(params, camera)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    ok = np.zeros(n, bool)
+    affine = np.zeros(2)
+    keyframes: list[int] = []
+    kf_store: list[tuple] = []  # (rgb f32, depth, conf, static) of every keyframe
+    ref_of = np.full(n, -1)  # reference keyframe of each frame
+    rel = np.tile(np.eye(4), (n, 1, 1))  # w2c_t @ c2w_ref at tracking time (for re-anchoring)
+    failures = []
+    losses = []
+
+    def add_keyframe(i, w2c_guess, depth, weight, track, iters):
+        nonlocal state, affine
+        rgb = cache.rgb(i)
+        conf = frontend.confidence_from_weight(weight) if mode == "monocular" else (depth > 0).astype(np.float32)
+        inp = _inputs(rgb, depth, conf, static_all, camera, params.tracking, w2c_guess, affine, track=track,
+                      keyframe=True, map_iters=iters, frame_id=i, timestamp=float(seq.timestamps[i]),
+                      track_depth=mode != "monocular")
+        t0 = time.perf_counter()
+        state, out = stepper(state, inp, True)
+        jax.block_until_ready(out.w2c)
+        timings["step_map"] += time.perf_counter() - t0
+        keyframes.append(i)
+        kf_store.append((np.asarray(inp.rgb), depth, conf, static_all))
+        affine = np.asarray(out.affine, np.float64)
+        return out
+
+    out = add_keyframe(first, np.eye(4), kf_depth, kf_weight, track=False, iters=int(cfg["mapping"]["init_iters"]))
+    c2w[first], ok[first], ref_of[first] = np.eye(4), True, first
+    kf, kf_pose = first, np.eye(4)  # reference keyframe and its c2w
+    log(f"frame {first}: first keyframe, {int(out.n_active)} Gaussians")
+    prev = [first]
+    for t in range(first + 1, n):
+        rgb = cache.rgb(t)
+        if rgb is None:
+            continue
+        t0 = time.perf_counter()
+        fl = flowmod.flow_with_check(cache.rgb(kf), rgb, preset=cfg["flow"]["preset"], dis=dis)
+        # constant velocity in the world frame, then PnP against the keyframe's pseudo-depth
+        w2c_prev = _invert(c2w[prev[-1]])
+        if len(prev) >= 2:
+            vel = w2c_prev @ c2w[prev[-2]]
+            w2c_cv = vel @ w2c_prev
+        else:
+            w2c_cv = w2c_prev
+        guess = frontend.pnp_guess(kf_depth, kf_weight, fl, K, w2c_cv @ kf_pose)
+        timings["flow"] += time.perf_counter() - t0
+        if not guess.ok:
+            failures.append(t)
+            log(f"warning: frame {t}: PnP against keyframe {kf} failed ({guess.inliers} inliers); "
+                "tracking from constant velocity and making it a keyframe")
+        w2c_guess = guess.T_rt @ _invert(kf_pose)
+        med = frontend.median_flow(fl)
+        is_kf = (med > cfg["keyframes"]["flow_px"] * px or t - kf >= cfg["keyframes"]["max_gap"] or not guess.ok
+                 or t == n - 1)
+        depth_t, weight_t = None, None
+        if is_kf:
+            if mode == "monocular":
+                depth_t, weight_t = frontend.fuse_keyframe_depth(kf_depth, kf_weight, fl, guess.T_rt, K)
+            else:
+                depth_t = _prior_depth(seq, t, mode_cfg, (w, h))
+                if depth_t is None:
+                    is_kf = False  # wait for a frame with depth
+                else:
+                    weight_t = np.where(depth_t > 0, frontend.DEPTH_CARRY_CAP, 0.0).astype(np.float32)
+        if is_kf:
+            out = add_keyframe(t, w2c_guess, depth_t, weight_t, track=True, iters=int(cfg["mapping"]["iters"]))
+        else:
+            d_track = _prior_depth(seq, t, mode_cfg, (w, h)) if mode != "monocular" else None
+            dz = np.zeros((h, w), np.float32) if d_track is None else d_track
+            inp = _inputs(rgb, dz, (dz > 0).astype(np.float32), static_all, camera, params.tracking, w2c_guess,
+                          affine, track=True, keyframe=False, map_iters=0, frame_id=t,
+                          timestamp=float(seq.timestamps[t]), track_depth=d_track is not None)
+            t1 = time.perf_counter()
+            state, out = stepper(state, inp, False)
+            jax.block_until_ready(out.w2c)
+            timings["step_track"] += time.perf_counter() - t1
+        w2c_t = np.asarray(out.w2c, np.float64)
+        affine = np.asarray(out.affine, np.float64)
+        c2w[t], ok[t], ref_of[t] = _invert(w2c_t), True, kf
+        rel[t] = w2c_t @ kf_pose
+        loss = float(out.track_loss)
+        if np.isfinite(loss):
+            losses.append(loss)
+            if len(losses) > 10 and loss > LOSS_ALARM_FACTOR * np.median(losses[-50:]):
+                log(f"warning: frame {t}: tracking loss {loss:.4f} is {loss / np.median(losses[-50:]):.1f}x the "
+                    "recent median (occlusion, blur or a tracking failure)")
+        if is_kf:
+            kf, kf_pose, kf_depth, kf_weight = t, c2w[t], depth_t, weight_t
+            ref_of[t] = t
+            rel[t] = np.eye(4)
+        prev = (prev + [t])[-2:]
+        if progress is not None:
+            progress(t, n, dict(loss=loss, keyframes=len(keyframes), gaussians=int(out.n_active)))
+    if ok.sum() < 2:
+        raise InputError(f"{seq.path}: fewer than 2 usable frames")
+
+    # --- global bundle adjustment of the keyframes (flow tracks), then the photometric refinement;
+    # the other frames keep their pose relative to their reference keyframe, Gaussians move with
+    # the keyframe that spawned them
+    kf_c2w = c2w[keyframes]
+    pool = state.pool
+    cam_final = camera
+    slot = {k: s for s, k in enumerate(keyframes)}
+
+    def reanchor(new_kf_c2w):
+        for t in np.flatnonzero(ok):
+            c2w[t] = _invert(rel[t] @ _invert(new_kf_c2w[slot[ref_of[t]]]))
+
+    if cfg["ba"]["enabled"] and len(keyframes) >= 3:
+        t0 = time.perf_counter()
+        images = [np.round(k[0] * 255).astype(np.uint8) for k in kf_store]
+        stars = twoview.keyframe_stars(images, keyframes, int(cfg["ba"]["span"]), preset=cfg["flow"]["preset"])
+        fix_focal = focal_source == "calibration" or not cfg["ba"]["focal"]
+        try:
+            w2c_ba, K_ba, rms, n_obs = twoview.bundle_adjust_poses(
+                stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal)
+        except InputError as err:
+            log(f"warning: bundle adjustment skipped: {err}")
+        else:
+            new_kf_c2w = np.stack([_invert(T) for T in w2c_ba])
+            pool = move_anchored(pool, keyframes, new_kf_c2w @ np.stack([_invert(c) for c in kf_c2w]))
+            reanchor(new_kf_c2w)
+            kf_c2w = new_kf_c2w
+            cam_final = Camera(K_ba[0, 0], K_ba[1, 1], K_ba[0, 2], K_ba[1, 2], w, h)
+            timings["ba"] = time.perf_counter() - t0
+            log(f"bundle adjustment of {len(keyframes)} keyframes: {len(stars)} stars, {n_obs} observations, "
+                f"rms {rms:.2f} px, focal {float(camera.fx):.2f} -> {K_ba[0, 0]:.2f} px ({timings['ba']:.1f} s)")
+
+    if cfg["refine"]["iters"] > 0:
+        t0 = time.perf_counter()
+        views = Views(rgb=jnp.asarray(np.stack([k[0] for k in kf_store])),
+                      depth=jnp.asarray(np.stack([k[1] for k in kf_store])),
+                      confidence=jnp.asarray(np.stack([k[2] for k in kf_store])),
+                      static=jnp.asarray(np.stack([k[3] for k in kf_store])),
+                      w2c=jnp.asarray(np.stack([_invert(c) for c in kf_c2w]), jnp.float32))
+        f_before = float(cam_final.fx)
+        pool, w2c_ref, cam_final, _, _ = refine_global(pool, cam_final, views, int(cfg["refine"]["iters"]),
+                                                       depth_scale, dataclasses.replace(rparams, step=stepper.params),
+                                                       log=log)
+        if rparams.refine_poses:
+            new_kf_c2w = np.stack([_invert(T) for T in w2c_ref])
+            reanchor(new_kf_c2w)
+            kf_c2w = new_kf_c2w
+        timings["refine"] = time.perf_counter() - t0
+        log(f"global refinement: {cfg['refine']['iters']} iterations over {len(keyframes)} keyframes (poses "
+            f"{'on' if rparams.refine_poses else 'off'}, focal {f_before:.2f} -> {float(cam_final.fx):.2f} px, "
+            f"{timings['refine']:.1f} s)")
+
+    # final renders at the keyframes (mesh)
+    cap = capacity_for(max(int(required_capacity(pool.renderable(T, cam_final), T, cam_final))
+                           for T in (jnp.asarray(_invert(c), jnp.float32) for c in kf_c2w)))
+    rend = jax.jit(lambda T: render_with_capacity(pool.renderable(T, cam_final), T, cam_final, capacity=cap))
+    kf_depths = []
+    for c in kf_c2w:
+        o = rend(jnp.asarray(_invert(c), jnp.float32))
+        a = np.asarray(o.alpha)
+        kf_depths.append(np.where(a > 0.5, np.asarray(o.depth) / np.maximum(a, 1e-6), 0.0))
+    timings["total"] = time.perf_counter() - t_start
+    traj = Trajectory(seq.timestamps[ok], c2w[ok])
+    return RunResult(sequence=seq, camera=cam_final, trajectory=traj, frame_ok=ok, keyframes=keyframes, pool=pool,
+                     kf_depths=np.stack(kf_depths), kf_c2w=kf_c2w, mode=mode, focal_source=focal_source,
+                     timings=timings, capacity=stepper.params.capacity, failures=failures)

@@ -1,0 +1,132 @@
+"""Final global refinement: keyframe poses, the focal length and the whole map, jointly, by Adam
+through the renderer over every keyframe (paper Sec. "global refinement"; MonoGS's colour
+refinement plus poses and intrinsics).
+
+``refine_step`` is pure and jitted; ``refine_global`` is the host driver (deterministic
+keyframe order, buffer growth on overflow). The first keyframe's pose is held fixed (it fixes
+the world frame); the monocular scale is held by the pseudo-depth terms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float
+
+from rosejax.lie import se3_exp
+from rosejax.losses import weighted_l1
+from rosejax.render import render_with_capacity
+from rosejax.slam import StepParams
+from rosejax.state import GaussianPool, renderable
+from rosejax.types import Camera, Gaussians
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineParams:
+    step: StepParams = StepParams()
+    lr_rotation: float = 2e-4
+    lr_translation: float = 2e-4  # in units of the scene's depth scale
+    lr_focal: float = 2e-4  # on log f
+    refine_poses: bool = True
+    refine_focal: bool = True
+
+
+class Views(eqx.Module):
+    """Every keyframe, stacked (K, ...)."""
+
+    rgb: Float[Array, "K H W 3"]
+    depth: Float[Array, "K H W"]
+    confidence: Float[Array, "K H W"]
+    static: Float[Array, "K H W"]
+    w2c: Float[Array, "K 4 4"]
+
+
+class Unknowns(eqx.Module):
+    pool: GaussianPool
+    xi: Float[Array, "K 6"]  # left twists applied to Views.w2c
+    log_focal: Float[Array, ""]  # added to log fx and log fy
+
+
+def camera_of(camera: Camera, log_focal) -> Camera:
+    s = jnp.exp(log_focal)
+    return Camera(camera.fx * s, camera.fy * s, camera.cx, camera.cy, camera.width, camera.height)
+
+
+def _loss(gaussians, xi, log_focal, active, camera, views: Views, k, capacity, w_depth):
+    w2c = se3_exp(xi[k]) @ views.w2c[k]
+    cam = camera_of(camera, log_focal)
+    out = render_with_capacity(renderable(gaussians, active, w2c, cam), w2c, cam, capacity=capacity)
+    st = views.static[k]
+    l_color = weighted_l1(out.color, views.rgb[k], st)
+    d = views.depth[k]
+    l_depth = weighted_l1(out.depth, d, st * views.confidence[k] * (d > 0))
+    return l_color + w_depth * l_depth, out.overflow
+
+
+def make_optimizer(params: RefineParams, depth_scale: float) -> optax.GradientTransformation:
+    """Adam on the map (mapping rates), the pose twists (per-DOF rates) and log f."""
+    on = lambda flag: 1.0 if flag else 0.0  # noqa: E731 (a switched-off group gets zero steps)
+    lr_pose = -on(params.refine_poses) * jnp.array([params.lr_translation * depth_scale] * 3 + [params.lr_rotation] * 3)
+    fields = {k: optax.adam(lr) for k, lr in params.step.learning_rates().items()}
+    labels = (Gaussians(*fields), "xi", "focal")
+    return optax.multi_transform(
+        {**fields, "xi": optax.chain(optax.scale_by_adam(), _per_dof_scale(lr_pose)),
+         "focal": optax.chain(optax.scale_by_adam(), optax.scale(-params.lr_focal * on(params.refine_focal)))},
+        labels)
+
+
+def _per_dof_scale(scale: Float[Array, "6"]) -> optax.GradientTransformation:
+    def update(updates, state, params=None):
+        return jax.tree_util.tree_map(lambda u: u * scale, updates), state
+    return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
+
+
+@functools.partial(jax.jit, static_argnames=("capacity", "w_depth", "opt"))
+def refine_step(unknowns: Unknowns, opt_state, camera: Camera, views: Views, k, *, capacity: int, w_depth: float,
+                opt: optax.GradientTransformation):
+    """One Adam step on keyframe k. Returns (unknowns, opt_state, loss, overflow)."""
+    pool = unknowns.pool
+    (loss, overflow), grads = jax.value_and_grad(_loss, argnums=(0, 1, 2), has_aux=True)(
+        pool.gaussians, unknowns.xi, unknowns.log_focal, pool.active, camera, views, k, capacity, w_depth)
+    g_gauss, g_xi, g_f = grads
+    g_xi = g_xi.at[0].set(0.0)  # the first keyframe fixes the world frame
+    params = (pool.gaussians, unknowns.xi, unknowns.log_focal)
+    updates, opt_state = opt.update((g_gauss, g_xi, g_f), opt_state, params)
+    g, xi, lf = optax.apply_updates(params, updates)
+    return Unknowns(pool.with_gaussians(g), xi, lf), opt_state, loss, overflow
+
+
+def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, depth_scale: float,
+                  params: RefineParams = RefineParams(), seed: int = 0, log=None):
+    """Run ``iters`` refinement steps cycling through the keyframes in a shuffled (seeded) order.
+
+    Returns (pool, refined w2c (K, 4, 4), refined camera, last losses).
+    """
+    n = views.w2c.shape[0]
+    unknowns = Unknowns(pool, jnp.zeros((n, 6), jnp.float32), jnp.float32(0.0))
+    opt = make_optimizer(params, depth_scale)
+    opt_state = opt.init((pool.gaussians, unknowns.xi, unknowns.log_focal))
+    rng = np.random.default_rng(seed)
+    order = np.concatenate([rng.permutation(n) for _ in range(-(-iters // n))])[:iters]
+    cap = params.step.capacity
+    losses = []
+    i = 0
+    while i < iters:
+        new, new_state, loss, overflow = refine_step(unknowns, opt_state, camera, views, jnp.int32(order[i]),
+                                                     capacity=cap, w_depth=params.step.w_depth, opt=opt)
+        if bool(overflow):
+            cap *= 2
+            continue
+        unknowns, opt_state = new, new_state
+        losses.append(float(loss))
+        if log is not None and (i % 100 == 0 or i == iters - 1):
+            log(f"refine {i:5d}/{iters}  loss {np.mean(losses[-n:]):.4f}")
+        i += 1
+    w2c = jax.vmap(lambda x, T: se3_exp(x) @ T)(unknowns.xi, views.w2c)
+    return unknowns.pool, np.asarray(w2c, np.float64), camera_of(camera, unknowns.log_focal), losses, cap

@@ -1,0 +1,200 @@
+"""Monocular (or RGB-D) Gaussian-splatting SLAM on a video.
+
+    python -m rosejax.run SEQ_DIR [--config FILE.yaml] [--out DIR] [--set key=value ...]
+    python -m rosejax.run --demo [--out DIR]
+
+SEQ_DIR: a TUM / Bonn / Wild-SLAM folder, an image folder or a video file. Outputs (default
+``runs/<sequence name>/``), all written into a temporary folder that is renamed at the end:
+trajectory.txt (TUM, camera-to-world, every input frame), intrinsics.json (input resolution),
+gaussians.ply, keyframes.txt, frames.txt, masks/<stem>.png (255 = dynamic), mesh.ply,
+config.yaml, log.txt, metrics.json (ATE when the sequence has ground truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rosejax.config import load_config, save_config
+from rosejax.errors import InputError, cli_main
+
+DEMO_FRAMES = 48
+
+
+def calibration_arg(value: str):
+    """data.calibration -> open_sequence's argument ('none': ignore any calibration file)."""
+    return None if value == "none" else value
+
+
+def _progress_bar(enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = {"bar": None}
+
+    def update(i, n, info):
+        if bar["bar"] is None:
+            bar["bar"] = tqdm(total=n, initial=i, unit="frame", dynamic_ncols=True, file=sys.stderr)
+        bar["bar"].n = i + 1
+        bar["bar"].set_postfix(loss=f"{info['loss']:.4f}", kf=info["keyframes"], gs=info["gaussians"], refresh=False)
+        bar["bar"].refresh()
+
+    def close():
+        if bar["bar"] is not None:
+            bar["bar"].close()
+
+    return update, close
+
+
+def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dict | None = None) -> dict:
+    """Write every output into a temporary sibling of ``out`` and rename it into place."""
+    from rosejax.io import Trajectory, write_tum_trajectory
+    from rosejax.io.calibration import Calibration, write_calibration_json
+    from rosejax.mesh import tsdf_fusion
+    from rosejax.ply import write_gaussians_ply
+    import jax
+
+    seq = result.sequence
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        n = len(seq)
+        # every input frame gets a pose: a frame that could not be read takes its predecessor's
+        c2w_all = np.tile(np.eye(4), (n, 1, 1))
+        ok_idx = np.flatnonzero(result.frame_ok)
+        for k, i in enumerate(ok_idx):
+            c2w_all[i] = result.trajectory.c2w[k]
+        last = c2w_all[ok_idx[0]]
+        for i in range(n):
+            if result.frame_ok[i]:
+                last = c2w_all[i]
+            else:
+                c2w_all[i] = last
+        write_tum_trajectory(tmp / "trajectory.txt", Trajectory(seq.timestamps, c2w_all))
+        nw, nh = seq.native_size
+        cam = result.camera.scaled(nw, nh)
+        write_calibration_json(tmp / "intrinsics.json", Calibration(float(cam.fx), float(cam.fy), float(cam.cx),
+                                                                    float(cam.cy), nw, nh))
+        pool = result.pool
+        idx = np.flatnonzero(np.asarray(pool.active))
+        g = jax.tree_util.tree_map(lambda x: x[idx], pool.gaussians)
+        write_gaussians_ply(tmp / "gaussians.ply", g)
+        (tmp / "keyframes.txt").write_text(
+            "# frame_index timestamp stem\n"
+            + "".join(f"{k} {seq.timestamps[k]:.6f} {seq.stems[k]}\n" for k in result.keyframes))
+        (tmp / "frames.txt").write_text(
+            "# frame_index timestamp stem tracked\n"
+            + "".join(f"{i} {seq.timestamps[i]:.6f} {seq.stems[i]} {int(result.frame_ok[i])}\n" for i in range(n)))
+        (tmp / "masks").mkdir()
+        for i, stem in enumerate(seq.stems):
+            m = result.masks.get(i)
+            img = np.zeros((nh, nw), np.uint8) if m is None else cv2.resize(
+                m.astype(np.uint8) * 255, (nw, nh), interpolation=cv2.INTER_NEAREST)
+            cv2.imwrite(str(tmp / "masks" / f"{stem}.png"), img)
+        if cfg["mesh"]["enabled"]:
+            valid = result.kf_depths > 0
+            med = float(np.median(result.kf_depths[valid])) if valid.any() else 1.0
+            mesh = tsdf_fusion(result.kf_depths, result.kf_c2w, np.asarray(result.camera.K, np.float64),
+                               voxel_size=cfg["mesh"]["voxel"] * med)
+            mesh.export(tmp / "mesh.ply")
+        save_config(cfg, tmp / "config.yaml")
+        metrics = dict(mode=result.mode, focal_source=result.focal_source, frames=n,
+                       frames_tracked=int(result.frame_ok.sum()), keyframes=len(result.keyframes),
+                       gaussians=int(len(idx)), tracking_failures=len(result.failures),
+                       fx=float(cam.fx), fy=float(cam.fy),
+                       seconds_total=round(result.timings["total"], 2),
+                       seconds_per_frame=round(result.timings["total"] / n, 3),
+                       timings={k: round(v, 2) for k, v in result.timings.items()})
+        if seq.has_gt:
+            from rosejax.eval import compute_ate
+
+            gt = seq.gt_trajectory()
+            est = Trajectory(seq.timestamps, c2w_all)
+            r = compute_ate(gt, est, align="sim3")
+            metrics["ate_sim3_cm"] = round(float(np.sqrt(np.mean(r.errors_m**2)) * 100), 3)
+            metrics["ate_pairs"] = int(len(r.errors_m))
+            metrics["ate_scale"] = round(r.scale, 5)
+        metrics.update(extra or {})
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        (tmp / "log.txt").write_text("\n".join(log_lines) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return metrics
+
+
+@cli_main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rosejax.run", description=__doc__.splitlines()[0])
+    ap.add_argument("seq", nargs="?", help="sequence folder or video file")
+    ap.add_argument("--demo", action="store_true", help="run on the embedded synthetic demo sequence")
+    ap.add_argument("--config", help="YAML config (package defaults + inherit_from)")
+    ap.add_argument("--out", help="output folder (default runs/<sequence name>)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.demo == bool(args.seq):
+        raise InputError("expected a sequence folder or --demo (not both)")
+    cfg = load_config(args.config, args.set)
+    from rosejax.io import open_sequence
+    from rosejax.pipeline import run_slam, validate_config
+
+    validate_config(cfg)
+    lines: list[str] = []
+
+    def log(msg: str) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        lines.append(f"{stamp} {msg}")
+        print(msg, file=sys.stderr, flush=True)
+
+    tmpdir = None
+    try:
+        if args.demo:
+            from rosejax.data.synthetic import generate_to_dir
+
+            tmpdir = tempfile.mkdtemp(prefix="rosejax-demo-")
+            seq_dir = Path(tmpdir) / "demo"
+            generate_to_dir(seq_dir, "demo", frames=DEMO_FRAMES, size=tuple(cfg["data"]["size"] or (320, 240)))
+            log(f"generated the synthetic demo sequence ({DEMO_FRAMES} frames) in {seq_dir}")
+        else:
+            seq_dir = Path(args.seq)
+            if not seq_dir.exists():
+                raise InputError(f"{seq_dir}: no such file or folder")
+        d = cfg["data"]
+        seq = open_sequence(seq_dir, fps=d["fps"], size=tuple(d["size"]) if d["size"] else None,
+                            max_diff=d["max_diff"], calibration=calibration_arg(d["calibration"]))
+        log(f"sequence {seq.name}: {len(seq)} frames, {seq.native_size[0]}x{seq.native_size[1]} "
+            f"-> working {seq.size[0]}x{seq.size[1]}, format {seq.format}"
+            + (", calibration given" if seq.calibration is not None else ", no calibration (self-calibrating)"))
+        out = Path(args.out) if args.out else Path("runs") / seq.name
+        update, close = _progress_bar(not args.quiet and sys.stderr.isatty())
+        try:
+            result = run_slam(seq, cfg, log=log, progress=update)
+        finally:
+            close()
+        metrics = write_outputs(result, cfg, out, lines)
+    finally:
+        if tmpdir is not None:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+    summary = ", ".join(f"{k} {metrics[k]}" for k in ("frames_tracked", "keyframes", "gaussians", "fx",
+                                                        "seconds_per_frame", "ate_sim3_cm") if k in metrics)
+    print(f"wrote {out}/ ({summary})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,190 @@
+"""The SLAM core: front-end geometry (PnP guess, keyframe depth fusion), the bundle adjustment
+of given poses, the map-update rules of the step, anchored map correction, and the whole run."""
+
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rosejax import frontend
+from rosejax.data.synthetic import generate
+from rosejax.geometry import flow as flowmod
+from rosejax.state import empty_pool, in_frustum
+from rosejax.types import Camera
+
+
+def _exact_flow(depth0, K, T_10, size):
+    """Exact flow 0 -> 1 of a depth map under the motion T_10 (camera 0 -> camera 1)."""
+    h, w = depth0.shape
+    grid = flowmod.pixel_grid(h, w)
+    X = frontend._lift_dense(depth0, grid, K)
+    P = X @ T_10[:3, :3].T + T_10[:3, 3]
+    uv = P[..., :2] / P[..., 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    return (uv - grid).astype(np.float32)
+
+
+def _flow_result(seq, a, b):
+    K = seq.K
+    T_ba = seq.w2c[b] @ seq.c2w[a]
+    fw = _exact_flow(seq.depth[a], K, T_ba, None)
+    bw = _exact_flow(seq.depth[b], K, np.linalg.inv(T_ba), None)
+    err = flowmod.fb_error(fw, bw)
+    valid, conf = flowmod.fb_confidence(err, 1.0)
+    return flowmod.FlowResult(fw, bw, err, valid, conf), T_ba
+
+
+@pytest.fixture(scope="module")
+def room():
+    return generate("static", frames=12, size=(64, 48))
+
+
+def test_pnp_recovers_the_relative_pose_from_exact_flow(room):
+    fl, T = _flow_result(room, 0, 6)
+    guess = frontend.pnp_guess(room.depth[0], np.ones_like(room.depth[0]), fl, room.K, np.eye(4))
+    assert guess.ok and guess.inliers > 60
+    assert np.abs(guess.T_rt[:3, 3] - T[:3, 3]).max() < 1e-3
+    assert np.abs(guess.T_rt[:3, :3] - T[:3, :3]).max() < 1e-3
+
+
+def test_pnp_without_depth_falls_back_to_the_guess(room):
+    fl, _ = _flow_result(room, 0, 6)
+    init = np.eye(4)
+    init[0, 3] = 0.1
+    guess = frontend.pnp_guess(np.zeros_like(room.depth[0]), np.zeros_like(room.depth[0]), fl, room.K, init)
+    assert not guess.ok and np.array_equal(guess.T_rt, init)
+
+
+def test_keyframe_depth_fusion_recovers_the_true_depth(room):
+    # carried: the true depth of keyframe 0; the triangulation of the exact flow agrees with it
+    fl, T = _flow_result(room, 0, 8)
+    d0 = room.depth[0].astype(np.float32)
+    depth, weight = frontend.fuse_keyframe_depth(d0, np.ones_like(d0), fl, T, room.K)
+    truth = room.depth[8]
+    good = weight > 0.5
+    assert good.mean() > 0.6
+    assert np.median(np.abs(depth[good] - truth[good]) / truth[good]) < 0.01
+    # a blunder in the carried depth (half the true value) loses against a confident triangulation
+    bad = d0 * np.where(np.arange(d0.shape[1]) < 20, 0.5, 1.0)[None]
+    depth2, _ = frontend.fuse_keyframe_depth(bad, np.full_like(d0, 0.1), fl, T, room.K)
+    region = good & (np.abs(depth2 - truth) < 0.02 * truth)
+    assert region.mean() > 0.5 * good.mean()
+
+
+def test_plausible_depth_drops_blunders():
+    d = np.full((10, 10), 2.0, np.float32)
+    d[0, 0], d[0, 1] = 0.01, 100.0
+    out, w = frontend.plausible_depth(d, np.ones_like(d))
+    assert out[0, 0] == 0 and out[0, 1] == 0 and w[0, 0] == 0 and out[5, 5] == 2.0
+
+
+def test_in_frustum_hides_far_off_axis_centres():
+    cam = Camera(50.0, 50.0, 31.5, 23.5, 64, 48)
+    means = jnp.array([[0.0, 0.0, 1.0], [0.64 * 1.2, 0.0, 1.0], [0.64 * 1.4, 0.0, 1.0], [0.0, 0.0, -1.0],
+                       [0.0, 0.0, 0.005]])
+    keep = np.asarray(in_frustum(means, jnp.eye(4), cam))
+    assert keep.tolist() == [True, True, False, False, False]
+
+
+def test_move_anchored_moves_only_its_keyframes_gaussians():
+    from rosejax.pipeline import move_anchored
+    from rosejax.state import _insert
+    from tests.helpers import random_gaussians
+
+    pool = empty_pool(8, 1)
+    pool = _insert(pool, random_gaussians(3, d=1), jnp.int32(3), 5)
+    pool = _insert(pool, random_gaussians(2, seed=1, d=1), jnp.int32(2), 9)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    moved = move_anchored(pool, [5], T[None])
+    m0, m1 = np.asarray(pool.gaussians.means), np.asarray(moved.gaussians.means)
+    a = np.asarray(pool.anchor)
+    assert (a == 5).sum() == 3 and (a == 9).sum() == 2
+    np.testing.assert_allclose(m1[a == 5], m0[a == 5] @ T[:3, :3].T + T[:3, 3], atol=1e-5)
+    np.testing.assert_array_equal(m1[a != 5], m0[a != 5])
+    # orientation: the rotation of each moved Gaussian is T's rotation times its own
+    from rosejax.io.trajectory import quat_to_rotmat
+
+    R0 = quat_to_rotmat(np.asarray(pool.gaussians.quats, np.float64)[a == 5])
+    R1 = quat_to_rotmat(np.asarray(moved.gaussians.quats, np.float64)[a == 5])
+    np.testing.assert_allclose(R1, T[:3, :3][None] @ R0, atol=1e-5)
+
+
+def test_bundle_adjustment_recovers_perturbed_poses(room):
+    from rosejax.geometry.twoview import Star, bundle_adjust_poses
+
+    # stars from exact projections of the room's depth: keyframes 0, 3, 6, 9
+    frames = [0, 3, 6, 9]
+    rng = np.random.default_rng(0)
+    stars = []
+    for a_i, a in enumerate(frames[:-1]):
+        views = frames[a_i + 1:a_i + 3]
+        v, u = np.mgrid[4:48:4, 4:64:4]
+        pts = np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)
+        obs, mask = [], []
+        for b in views:
+            fl, _ = _flow_result(room, a, b)
+            ob = pts + fl.flow[v.ravel(), u.ravel()]
+            obs.append(ob)
+            mask.append((ob[:, 0] > 0) & (ob[:, 0] < 63) & (ob[:, 1] > 0) & (ob[:, 1] < 47))
+        stars.append(Star(a, tuple(views), pts, np.stack(obs), np.stack(mask), np.zeros((len(views), 3, 3))))
+    truth = np.stack([room.w2c[f] for f in frames])
+    noisy = truth.copy()
+    for k in range(1, len(frames)):
+        noisy[k, :3, 3] += rng.normal(0, 0.01, 3)
+    w2c, K, rms, n_obs = bundle_adjust_poses(stars, frames, noisy, room.K, fix_focal=True)
+    assert rms < 1e-3 and n_obs > 100
+    # the gauge (first pose, one scale coordinate) is held: compare after a similarity-free check
+    # of the relative translations' directions and the rotations
+    for k in range(1, len(frames)):
+        rel_est = w2c[k] @ np.linalg.inv(w2c[0])
+        rel_true = truth[k] @ np.linalg.inv(truth[0])
+        np.testing.assert_allclose(rel_est[:3, :3], rel_true[:3, :3], atol=1e-4)
+        t_e, t_t = rel_est[:3, 3], rel_true[:3, 3]
+        assert np.dot(t_e, t_t) / (np.linalg.norm(t_e) * np.linalg.norm(t_t)) > 0.9999
+
+
+# --- the whole run (compiled, small) ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def static_dir(tmp_path_factory):
+    from rosejax.data.synthetic import generate_to_dir
+
+    out = tmp_path_factory.mktemp("seq") / "static"
+    generate_to_dir(out, "static", frames=30, size=(128, 96))
+    return out
+
+
+SMALL = ["data.size=[128,96]", "mapping.iters=10", "mapping.init_iters=40", "refine.iters=20",
+         "tracking.iters=[5,0]", "init.calib_frames=30"]
+
+
+@pytest.mark.compiled
+def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path):
+    from rosejax.io import read_calibration, read_tum_trajectory
+    from rosejax.ply import read_gaussians_ply
+    from rosejax.run import main
+
+    out = tmp_path / "run"
+    args = [str(static_dir), "--out", str(out), "--quiet"]
+    for s in SMALL:
+        args += ["--set", s]
+    assert main(args) == 0
+    traj = read_tum_trajectory(out / "trajectory.txt")
+    stems = sorted(p.stem for p in (static_dir / "rgb").iterdir())
+    assert len(traj) == 30 and len(list((out / "masks").iterdir())) == 30
+    assert sorted(p.stem for p in (out / "masks").iterdir()) == stems
+    cal = read_calibration(out / "intrinsics.json")
+    assert (cal.width, cal.height) == (128, 96)
+    g = read_gaussians_ply(out / "gaussians.ply")
+    assert g.count > 500
+    metrics = json.loads((out / "metrics.json").read_text())
+    gt = read_tum_trajectory(static_dir / "groundtruth.txt")
+    path = np.sum(np.linalg.norm(np.diff(gt.positions, axis=0), axis=1))
+    # loose at 128x96 with 10 mapping iterations (measured 4.9 %); a broken tracker is at tens of %
+    assert metrics["ate_sim3_cm"] / 100 < 0.08 * path
+    assert (out / "mesh.ply").stat().st_size > 0 and (out / "config.yaml").is_file()
+    assert not list(tmp_path.glob(".run-*"))  # no temporary left behind
