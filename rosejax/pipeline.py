@@ -323,6 +323,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     rel = np.tile(np.eye(4), (n, 1, 1))  # w2c_t @ c2w_ref at tracking time (for re-anchoring)
     failures = []
     losses = []
+    extra_views: dict[int, list] = {}  # keyframe -> [(frame, grid obs, usable)] for the bundle adjustment
 
     def add_keyframe(i, w2c_guess, depth, weight, track, iters):
         nonlocal state, affine
@@ -381,6 +382,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         if is_kf:
             out = add_keyframe(t, w2c_guess, depth_t, weight_t, track=True, iters=int(cfg["mapping"]["iters"]))
         else:
+            if cfg["ba"]["enabled"]:
+                extra_views.setdefault(kf, []).append((t, *twoview.grid_observations(fl)))
             d_track = _prior_depth(seq, t, mode_cfg, (w, h)) if mode != "monocular" else None
             dz = np.zeros((h, w), np.float32) if d_track is None else d_track
             inp = _inputs(rgb, dz, (dz > 0).astype(np.float32), static_all, camera, params.tracking, w2c_guess,
@@ -425,22 +428,44 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     if cfg["ba"]["enabled"] and len(keyframes) >= 3:
         t0 = time.perf_counter()
         images = [np.round(k[0] * 255).astype(np.uint8) for k in kf_store]
-        stars = twoview.keyframe_stars(images, keyframes, int(cfg["ba"]["span"]), preset=cfg["flow"]["preset"])
+        span = int(cfg["ba"]["span"])
         fix_focal = focal_source == "calibration" or not cfg["ba"]["focal"]
         try:
-            w2c_ba, K_ba, rms, n_obs = twoview.bundle_adjust_poses(
+            # 1) the keyframes (wide baselines), 2) every other frame against the fixed keyframes:
+            # adjusting all together let the short-baseline frames pull the keyframes (measured
+            # on teddy: keyframe ATE 1.36 cm alone, 2.17 cm jointly)
+            pairs: dict = {}
+            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"], cache=pairs)
+            w2c_kf, K_ba, rms, n_obs = twoview.bundle_adjust_poses(
                 stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal)
+            kf_ba = {k: _invert(T) for k, T in zip(keyframes, w2c_kf)}
+            observed = list(keyframes)
+            if extra_views:
+                stars = twoview.keyframe_stars(images, keyframes, span, extra_views=extra_views,
+                                               preset=cfg["flow"]["preset"], cache=pairs)
+                observed = sorted({s.ref for s in stars} | {v for s in stars for v in s.views} | set(keyframes))
+                # the other frames start from their tracked pose relative to their keyframe
+                start = {f: _invert(rel[f] @ _invert(kf_ba[ref_of[f]])) for f in observed}
+                w2c_ba, _, _, _ = twoview.bundle_adjust_poses(
+                    stars, observed, np.stack([_invert(start[f]) for f in observed]), K_ba, fix_focal=True,
+                    fixed_frames=keyframes)
+            else:
+                w2c_ba = w2c_kf
         except InputError as err:
             log(f"warning: bundle adjustment skipped: {err}")
         else:
-            new_kf_c2w = np.stack([_invert(T) for T in w2c_ba])
+            ba_c2w = {f: _invert(T) for f, T in zip(observed, w2c_ba)}
+            new_kf_c2w = np.stack([ba_c2w.get(k, c2w[k]) for k in keyframes])
             pool = move_anchored(pool, keyframes, new_kf_c2w @ np.stack([_invert(c) for c in kf_c2w]))
-            reanchor(new_kf_c2w)
+            reanchor(new_kf_c2w)  # frames the adjustment did not see keep their relative pose
+            for f, c in ba_c2w.items():
+                c2w[f] = c
             kf_c2w = new_kf_c2w
             cam_final = Camera(K_ba[0, 0], K_ba[1, 1], K_ba[0, 2], K_ba[1, 2], w, h)
             timings["ba"] = time.perf_counter() - t0
-            log(f"bundle adjustment of {len(keyframes)} keyframes: {len(stars)} stars, {n_obs} observations, "
-                f"rms {rms:.2f} px, focal {float(camera.fx):.2f} -> {K_ba[0, 0]:.2f} px ({timings['ba']:.1f} s)")
+            log(f"bundle adjustment of {len(observed)} frames ({len(keyframes)} keyframes): {len(stars)} stars, "
+                f"{n_obs} keyframe observations, rms {rms:.2f} px, focal {float(camera.fx):.2f} -> {K_ba[0, 0]:.2f} px "
+                f"({timings['ba']:.1f} s)")
 
     if cfg["refine"]["iters"] > 0:
         t0 = time.perf_counter()

@@ -1159,25 +1159,61 @@ def initialize_from_video(frames: Sequence[np.ndarray], K: np.ndarray | None = N
 # --- keyframe bundle adjustment (poses given) ------------------------------------------------
 
 
+def grid_observations(flow: flowmod.FlowResult) -> tuple[np.ndarray, np.ndarray]:
+    """(obs (N, 2), usable (N,)) of a flow on the grid of :func:`pair_observations` (same
+    points, same order): what a frame contributes to its reference keyframe's star."""
+    h, w = flow.flow.shape[:2]
+    _, obs, conf = epipolar.sample_correspondences(flow.flow, flow.confidence, max_points=h * w,
+                                                   min_confidence=-1.0)
+    return obs.astype(np.float32), conf > MIN_FLOW_CONFIDENCE
+
+
 def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span: int, *,
+                   extra_views: dict | None = None, views_per_star: int = 7,
                    preset: str = flowmod.DEFAULT_PRESET, max_points: int = STAR_POINTS,
-                   seed: int = epipolar.RNG_SEED) -> list[Star]:
+                   seed: int = epipolar.RNG_SEED, cache: dict | None = None) -> list[Star]:
     """Stars of a keyframe sequence: keyframe i as reference, the next ``span`` keyframes as
-    views (direct flows, so tracks do not drift). images[i] is keyframe frame_ids[i]."""
+    views (direct flows, so tracks do not drift). images[i] is keyframe frame_ids[i].
+
+    extra_views: {keyframe frame id: [(frame, obs (N, 2), usable (N,))]} — the other frames,
+    observed on the grid of :func:`grid_observations` by the flow from that keyframe. A star
+    with more than ``views_per_star`` views is split into several stars of the same reference,
+    each with the keyframe views (they fix the points' depths) and a share of the others.
+    cache: a dict that keeps the keyframe pairs' observations for a later call.
+    """
     dis = flowmod.make_dis(preset)
-    observations = {}
+    cache = {} if cache is None else cache
+    extra_views = extra_views or {}
+    stars = []
     for a in range(len(images)):
+        observations = {}
         for b in range(a + 1, min(len(images), a + span + 1)):
-            try:
-                geo = pair_geometry(images[a], images[b], (frame_ids[a], frame_ids[b]), preset=preset, dis=dis)
-            except InputError:
-                continue
-            observations[(frame_ids[a], frame_ids[b])] = (*pair_observations(geo), geo.fundamental.F)
-    return build_stars(observations, max_points, seed)
+            pair = (frame_ids[a], frame_ids[b])
+            if pair not in cache:
+                try:
+                    geo = pair_geometry(images[a], images[b], pair, preset=preset, dis=dis)
+                    cache[pair] = (*pair_observations(geo), geo.fundamental.F)
+                except InputError:
+                    cache[pair] = None
+            if cache[pair] is not None:
+                observations[pair] = cache[pair]
+        if not observations:
+            continue
+        pts = next(iter(observations.values()))[0]
+        others = extra_views.get(frame_ids[a], [])
+        room = max(1, views_per_star - len(observations))
+        chunks = [others[i:i + room] for i in range(0, len(others), room)] or [[]]
+        for c, chunk in enumerate(chunks):
+            obs = dict(observations)
+            for frame, o, usable in chunk:
+                obs[(frame_ids[a], int(frame))] = (pts, np.asarray(o, np.float64), np.asarray(usable), np.zeros((3, 3)))
+            stars += build_stars(obs, max_points, seed + c)
+    return stars
 
 
 def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: np.ndarray,
-                        K: np.ndarray, *, fix_focal: bool = True, loss_scale: float = REFINE_LOSS_SCALE_PX,
+                        K: np.ndarray, *, fix_focal: bool = True, fixed_frames: Sequence[int] = (),
+                        loss_scale: float = REFINE_LOSS_SCALE_PX,
                         outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
                         focal_range_w: tuple[float, float] = FOCAL_RANGE_W):
     """Bundle adjustment of the world-to-camera poses w2c0 (F, 4, 4) of frames ``frame_ids``
@@ -1186,6 +1222,8 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
     The gauge is the first frame's pose and the largest translation coordinate of the frame
     furthest from it (so the scale stays that of w2c0). K may have fx != fy and any principal
     point: pixel rows are rescaled by fx / fy so that one focal describes both axes.
+    fixed_frames: frames whose poses are held (e.g. keyframes adjusted before, when the other
+    frames are added: each then gets a motion-only solve against them).
     Returns (w2c (F, 4, 4), K (3, 3), rms px, observations used).
     """
     w2c0 = np.asarray(w2c0, np.float64)
@@ -1215,7 +1253,10 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
     free[1:7] = False
     rel = t0 - np.einsum("kij,j->ki", R0 @ R0[0].T, t0[0])  # translation relative to frame 0
     far = int(np.argmax(np.linalg.norm(rel, axis=1)))
-    if far != 0:
+    for f in fixed_frames:
+        if int(f) in node:
+            free[1 + 6 * node[int(f)]: 7 + 6 * node[int(f)]] = False
+    if far != 0 and not fixed_frames:
         free[4 + 6 * far + int(np.argmax(np.abs(t0[far])))] = False
     prob = _Problem(pts, obs, mask, refs, view_nodes, R0, t0, free)
     width = 2 * cx + 1
