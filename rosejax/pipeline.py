@@ -62,6 +62,8 @@ class RunResult:
     masks: dict = field(default_factory=dict)  # frame index -> (H, W) bool dynamic (working res)
     capacity: int = 0
     failures: list = field(default_factory=list)
+    #: per-frame milliseconds: flow + PnP, tracking steps, keyframe (tracking + mapping) steps
+    frame_ms: dict = field(default_factory=dict)
 
 
 def step_params(cfg: dict) -> tuple[StepParams, RefineParams]:
@@ -261,6 +263,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     after every frame."""
     validate_config(cfg)
     timings = {"init": 0.0, "flow": 0.0, "step_track": 0.0, "step_map": 0.0, "ba": 0.0, "refine": 0.0}
+    frame_ms: dict[str, list] = {"flow": [], "track": [], "keyframe": []}
     n = len(seq)
     if n < 2:
         raise InputError(f"{seq.path}: {n} frame(s); SLAM needs at least 2")
@@ -323,6 +326,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     rel = np.tile(np.eye(4), (n, 1, 1))  # w2c_t @ c2w_ref at tracking time (for re-anchoring)
     failures = []
     losses = []
+    poor_since = None  # first frame of a run of frames with an alarming tracking loss
     extra_views: dict[int, list] = {}  # keyframe -> [(frame, grid obs, usable)] for the bundle adjustment
 
     def add_keyframe(i, w2c_guess, depth, weight, track, iters):
@@ -336,6 +340,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         state, out = stepper(state, inp, True)
         jax.block_until_ready(out.w2c)
         timings["step_map"] += time.perf_counter() - t0
+        frame_ms["keyframe"].append(1000 * (time.perf_counter() - t0))
         keyframes.append(i)
         kf_store.append((np.asarray(inp.rgb), depth, conf, static_all))
         affine = np.asarray(out.affine, np.float64)
@@ -361,6 +366,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             w2c_cv = w2c_prev
         guess = frontend.pnp_guess(kf_depth, kf_weight, fl, K, w2c_cv @ kf_pose)
         timings["flow"] += time.perf_counter() - t0
+        frame_ms["flow"].append(1000 * (time.perf_counter() - t0))
         if not guess.ok:
             failures.append(t)
             log(f"warning: frame {t}: PnP against keyframe {kf} failed ({guess.inliers} inliers); "
@@ -382,27 +388,39 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         if is_kf:
             out = add_keyframe(t, w2c_guess, depth_t, weight_t, track=True, iters=int(cfg["mapping"]["iters"]))
         else:
-            if cfg["ba"]["enabled"]:
+            if cfg["ba"]["enabled"] and (mode == "monocular" or cfg["ba"]["with_depth_prior"]):
                 extra_views.setdefault(kf, []).append((t, *twoview.grid_observations(fl)))
             d_track = _prior_depth(seq, t, mode_cfg, (w, h)) if mode != "monocular" else None
             dz = np.zeros((h, w), np.float32) if d_track is None else d_track
+            # the photometric refinement of a non-keyframe only feeds the bundle adjustment's start
+            # (which re-estimates it); by default it runs on keyframes and when PnP failed
+            track = bool(cfg["tracking"]["every_frame"]) or not guess.ok
             inp = _inputs(rgb, dz, (dz > 0).astype(np.float32), static_all, camera, params.tracking, w2c_guess,
-                          affine, track=True, keyframe=False, map_iters=0, frame_id=t,
+                          affine, track=track, keyframe=False, map_iters=0, frame_id=t,
                           timestamp=float(seq.timestamps[t]), track_depth=d_track is not None)
             t1 = time.perf_counter()
             state, out = stepper(state, inp, False)
             jax.block_until_ready(out.w2c)
             timings["step_track"] += time.perf_counter() - t1
+            frame_ms["track"].append(1000 * (time.perf_counter() - t1))
         w2c_t = np.asarray(out.w2c, np.float64)
         affine = np.asarray(out.affine, np.float64)
-        c2w[t], ok[t], ref_of[t] = _invert(w2c_t), True, kf
-        rel[t] = w2c_t @ kf_pose
         loss = float(out.track_loss)
         if np.isfinite(loss):
+            ref_loss = float(np.median(losses[-50:])) if len(losses) > 10 else None
             losses.append(loss)
-            if len(losses) > 10 and loss > LOSS_ALARM_FACTOR * np.median(losses[-50:]):
-                log(f"warning: frame {t}: tracking loss {loss:.4f} is {loss / np.median(losses[-50:]):.1f}x the "
-                    "recent median (occlusion, blur or a tracking failure)")
+            poor = ref_loss is not None and loss > LOSS_ALARM_FACTOR * ref_loss
+            if poor and poor_since is None:
+                poor_since = t
+                log(f"warning: frame {t}: tracking loss {loss:.4f} is {loss / ref_loss:.1f}x the recent median "
+                    "(occlusion, blur or a poor map view); PnP on the flow keeps the pose")
+            elif not poor and poor_since is not None:
+                log(f"frame {t}: tracking loss back to normal after {t - poor_since} frames")
+                poor_since = None
+            if poor and guess.ok:
+                w2c_t = w2c_guess  # the photometric refinement is not trusted against a poor view
+        c2w[t], ok[t], ref_of[t] = _invert(w2c_t), True, kf
+        rel[t] = w2c_t @ kf_pose
         if is_kf:
             kf, kf_pose, kf_depth, kf_weight = t, c2w[t], depth_t, weight_t
             ref_of[t] = t
@@ -425,7 +443,10 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         for t in np.flatnonzero(ok):
             c2w[t] = _invert(rel[t] @ _invert(new_kf_c2w[slot[ref_of[t]]]))
 
-    if cfg["ba"]["enabled"] and len(keyframes) >= 3:
+    # with a depth prior the flow-only adjustment throws the depth away (teddy RGB-D: 1.49 cm with it,
+    # 0.8 cm without): by default it runs in monocular mode only
+    use_ba = cfg["ba"]["enabled"] and (mode == "monocular" or cfg["ba"]["with_depth_prior"])
+    if use_ba and len(keyframes) >= 3:
         t0 = time.perf_counter()
         images = [np.round(k[0] * 255).astype(np.uint8) for k in kf_store]
         span = int(cfg["ba"]["span"])
@@ -500,4 +521,4 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     traj = Trajectory(seq.timestamps[ok], c2w[ok])
     return RunResult(sequence=seq, camera=cam_final, trajectory=traj, frame_ok=ok, keyframes=keyframes, pool=pool,
                      kf_depths=np.stack(kf_depths), kf_c2w=kf_c2w, mode=mode, focal_source=focal_source,
-                     timings=timings, capacity=stepper.params.capacity, failures=failures)
+                     timings=timings, capacity=stepper.params.capacity, failures=failures, frame_ms=frame_ms)

@@ -188,3 +188,44 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert metrics["ate_sim3_cm"] / 100 < 0.08 * path
     assert (out / "mesh.ply").stat().st_size > 0 and (out / "config.yaml").is_file()
     assert not list(tmp_path.glob(".run-*"))  # no temporary left behind
+    # the render command: keyframes only, input resolution, named after the input frames
+    from rosejax.render.__main__ import main as render_main
+
+    rdir = tmp_path / "renders"
+    assert render_main([str(out), "--out", str(rdir), "--frames", "keyframes"]) == 0
+    kfs = [line.split()[2] for line in (out / "keyframes.txt").read_text().splitlines() if not line.startswith("#")]
+    assert sorted(p.stem for p in rdir.glob("*.png")) == sorted(kfs)
+    import cv2
+
+    from rosejax.eval import psnr
+
+    img = cv2.imread(str(rdir / f"{kfs[0]}.png"))[..., ::-1] / 255.0
+    ref = cv2.imread(str(static_dir / "rgb" / f"{kfs[0]}.png"))[..., ::-1] / 255.0
+    assert img.shape == ref.shape and psnr(img, ref) > 15.0
+    depth = cv2.imread(str(rdir / "depth" / f"{kfs[0]}.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16 and (depth > 0).mean() > 0.5
+
+
+def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    from rosejax.run import main
+
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing" in err[0]
+    one = tmp_path / "one"
+    (one / "rgb").mkdir(parents=True)
+    cv2 = pytest.importorskip("cv2")
+    cv2.imwrite(str(one / "rgb" / "000000.png"), np.zeros((48, 64, 3), np.uint8))
+    assert main([str(one), "--out", str(out), "--quiet", "--set", "data.size=[64,48]"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "at least 2" in err[-1] and not out.exists()
+    assert main([str(one), "--out", str(out), "--set", "keyframes.ring_size=0"]) == 2
+    assert "keyframes.ring_size" in capsys.readouterr().err
+
+
+def test_render_command_names_a_missing_run(tmp_path, capsys):
+    from rosejax.render.__main__ import main as render_main
+
+    assert render_main([str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "gaussians.ply" in capsys.readouterr().err

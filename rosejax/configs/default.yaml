@@ -20,8 +20,9 @@ keyframes:
   max_gap: 30             # ... or after this many frames
   ring_size: 8            # keyframes kept in the state for mapping (newest + random older ones)
 tracking:
-  levels: [2, 1]          # pyramid downsampling factors, coarse to fine
-  iters: [20, 10]         # Adam iterations per level (upper bounds: early stop on small updates)
+  every_frame: false      # photometric tracking of every frame (else: keyframes and PnP failures; see README)
+  levels: [2]             # pyramid downsampling factors, coarse to fine (e.g. [2, 1])
+  iters: [10]             # Adam iterations per level (upper bounds: early stop on small updates)
   lr_rotation: 0.001
   lr_translation: 0.001
   lr_exposure: 0.01
@@ -49,10 +50,11 @@ mapping:
   prune_relative_size: 0.2
 ba:
   enabled: true           # final bundle adjustment of the keyframe poses on flow tracks
+  with_depth_prior: false # also in RGB-D / depth-prior mode (it ignores the depth: worse there)
   span: 3                 # each keyframe is matched to the next 3 (direct flows)
   focal: false            # also refine f (self-calibrated only); on teddy it moved f from -0.7 % to +5.2 %
 refine:
-  iters: 300              # photometric refinement iterations over all keyframes (0: off)
+  iters: 150              # photometric refinement iterations over all keyframes (0: off)
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
   focal: false            # made ATE and focal worse at this map quality (see the issue note)
   lr_rotation: 0.0002

@@ -1,0 +1,133 @@
+"""Render a run's final map at the estimated pose of its frames.
+
+    python -m rosejax.render RUN_DIR --out DIR [--frames all|keyframes] [--size WxH]
+
+Reads RUN_DIR/gaussians.ply, intrinsics.json, trajectory.txt and frames.txt (keyframes.txt for
+``--frames keyframes``), as written by ``python -m rosejax.run``. Writes DIR/<stem>.png (colour,
+named after the input frames) and DIR/depth/<stem>.png (16-bit, depth x 5000, 0 where the map
+is transparent: alpha <= 0.5), at the input resolution unless --size is given. DIR is written
+under a temporary name and renamed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rosejax.errors import InputError, cli_main
+
+DEPTH_PNG_SCALE = 5000.0
+#: rendered depth is written where the rendered alpha exceeds this
+MIN_ALPHA = 0.5
+
+
+def read_frame_list(path: Path) -> list[tuple[int, float, str]]:
+    """frames.txt / keyframes.txt rows: (frame index, timestamp, stem)."""
+    if not path.is_file():
+        raise InputError(f"{path}: missing (expected the output folder of python -m rosejax.run)")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            rows.append((int(parts[0]), float(parts[1]), parts[2]))
+        except (ValueError, IndexError):
+            raise InputError(f"{path}:{n}: expected 'frame_index timestamp stem ...', got {line!r}") from None
+    return rows
+
+
+def _parse_size(text: str | None):
+    if text is None:
+        return None
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size '{text}': expected WxH, e.g. 640x480") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise InputError(f"--size {text}: expected sides between 16 and 8192 pixels")
+    return w, h
+
+
+def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=print) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from rosejax.io import read_calibration, read_tum_trajectory
+    from rosejax.ply import read_gaussians_ply
+    from rosejax.render import capacity_for, render_with_capacity, required_capacity
+    from rosejax.state import GaussianPool
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: not a folder (expected the output folder of python -m rosejax.run)")
+    for name in ("gaussians.ply", "intrinsics.json", "trajectory.txt"):
+        if not (run_dir / name).is_file():
+            raise InputError(f"{run_dir / name}: missing (expected the output folder of python -m rosejax.run)")
+    g = read_gaussians_ply(run_dir / "gaussians.ply")
+    calib = read_calibration(run_dir / "intrinsics.json")
+    if size is not None:
+        calib = calib.scaled(*size)
+    camera = calib.to_camera()
+    traj = read_tum_trajectory(run_dir / "trajectory.txt")
+    rows = read_frame_list(run_dir / ("frames.txt" if frames == "all" else "keyframes.txt"))
+    all_rows = read_frame_list(run_dir / "frames.txt")
+    if len(all_rows) != len(traj):
+        raise InputError(f"{run_dir / 'frames.txt'} lists {len(all_rows)} frames but trajectory.txt has {len(traj)} poses")
+    w2c = np.linalg.inv(traj.c2w)
+    pool = GaussianPool(g, jnp.ones(g.count, bool), jnp.zeros(g.count, jnp.int32))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        (tmp / "depth").mkdir()
+        cap = None
+        fn = None
+        for idx, _, stem in rows:
+            if not 0 <= idx < len(traj):
+                raise InputError(f"frame index {idx} is outside the trajectory's {len(traj)} poses")
+            T = jnp.asarray(w2c[idx], jnp.float32)
+            gv = pool.renderable(T, camera)
+            need = int(required_capacity(gv, T, camera))
+            if cap is None or need > cap:
+                cap = capacity_for(need)
+                fn = jax.jit(lambda T, cap=cap: render_with_capacity(pool.renderable(T, camera), T, camera, capacity=cap))
+            o = fn(T)
+            color = np.clip(np.asarray(o.color), 0.0, 1.0)
+            alpha = np.asarray(o.alpha)
+            depth = np.where(alpha > MIN_ALPHA, np.asarray(o.depth) / np.maximum(alpha, 1e-6), 0.0)
+            cv2.imwrite(str(tmp / f"{stem}.png"),
+                        cv2.cvtColor((color * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(tmp / "depth" / f"{stem}.png"),
+                        np.clip(depth * DEPTH_PNG_SCALE + 0.5, 0, 65535).astype(np.uint16))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log(f"rendered {len(rows)} frames at {camera.width}x{camera.height} to {out}/ (depth x{DEPTH_PNG_SCALE:g} in {out / 'depth'}/)")
+    return len(rows)
+
+
+@cli_main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rosejax.render", description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", help="output folder of python -m rosejax.run")
+    ap.add_argument("--out", required=True, help="folder for the renders")
+    ap.add_argument("--frames", choices=("all", "keyframes"), default="all")
+    ap.add_argument("--size", help="render size WxH (default: the input resolution)")
+    args = ap.parse_args(argv)
+    render_run(Path(args.run_dir), Path(args.out), args.frames, _parse_size(args.size))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
