@@ -159,7 +159,7 @@ def static_dir(tmp_path_factory):
 
 
 SMALL = ["data.size=[128,96]", "mapping.iters=10", "mapping.init_iters=40", "refine.iters=20",
-         "tracking.iters=[5,0]", "init.calib_frames=30"]
+         "tracking.iters=[5]", "init.calib_frames=30"]
 
 
 @pytest.mark.compiled
@@ -229,3 +229,41 @@ def test_render_command_names_a_missing_run(tmp_path, capsys):
 
     assert render_main([str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "gaussians.ply" in capsys.readouterr().err
+
+
+@pytest.mark.compiled
+def test_slam_step_scans_and_is_deterministic():
+    """Two frames through lax.scan give exactly what two separate step calls give."""
+    import functools
+
+    import jax
+
+    from rosejax.config import defaults
+    from rosejax.pipeline import _inputs, step_params
+    from rosejax.slam import max_spawn, slam_step
+    from rosejax.state import init_state
+
+    seq = generate("static", frames=3, size=(32, 24))
+    cam = seq.camera()
+    cfg = defaults()
+    cfg["mapping"]["iters"] = 3
+    params, _ = step_params(cfg)
+    params = __import__("dataclasses").replace(params, capacity=1 << 14)
+    state = init_state(cam, 3, 4, 1, capacity=1 << 10, depth_scale=1.0)
+    assert state.pool.capacity >= max_spawn(cam, params)
+    ones = np.ones((24, 32), np.float32)
+    inputs = [_inputs(seq.rgb[i], seq.depth[i], ones, ones, cam, params.tracking, seq.w2c[i], np.zeros(2),
+                      track=i > 0, keyframe=True, map_iters=3, frame_id=i, timestamp=float(i), track_depth=False)
+              for i in range(2)]
+    s_loop = state
+    outs = []
+    for inp in inputs:
+        s_loop, o = slam_step(s_loop, inp, params)
+        outs.append(o)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *inputs)
+    s_scan, o_scan = jax.jit(lambda s, x: jax.lax.scan(functools.partial(slam_step, params=params), s, x))(state, stacked)
+    assert not bool(np.any(np.asarray(o_scan.overflow)))
+    np.testing.assert_allclose(np.asarray(o_scan.w2c[1]), np.asarray(outs[1].w2c), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s_scan.pool.gaussians.means), np.asarray(s_loop.pool.gaussians.means), atol=1e-5)
+    assert int(o_scan.n_active[1]) == int(outs[1].n_active) > 0
+    assert np.isfinite(float(outs[1].track_loss)) and int(outs[1].track_iters) > 0
