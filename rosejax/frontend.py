@@ -77,6 +77,14 @@ def pnp_guess(depth: np.ndarray, weight: np.ndarray, flow: flowmod.FlowResult, K
         return PoseGuess(T_init, 0, False)
     X = _lift(depth, uu, vv, K).astype(np.float64)
     x = (np.stack([uu, vv], -1) + flow.flow[vv, uu]).astype(np.float64)
+    return pnp_points(X, x, K, T_init)
+
+
+def pnp_points(X: np.ndarray, x: np.ndarray, K: np.ndarray, T_init: np.ndarray) -> PoseGuess:
+    """Camera pose T (points' frame -> camera) from 3D points X (N, 3) seen at pixels x (N, 2):
+    RANSAC PnP from T_init, then Levenberg-Marquardt on the inliers."""
+    if len(X) < PNP_MIN_INLIERS:
+        return PoseGuess(T_init, 0, False)
     rvec0 = cv2.Rodrigues(T_init[:3, :3])[0]
     tvec0 = T_init[:3, 3].reshape(3, 1).copy()
     ok, rvec, tvec, inl = cv2.solvePnPRansac(

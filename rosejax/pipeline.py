@@ -452,26 +452,31 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         span = int(cfg["ba"]["span"])
         fix_focal = focal_source == "calibration" or not cfg["ba"]["focal"]
         try:
-            # 1) the keyframes (wide baselines), 2) every other frame against the fixed keyframes:
-            # adjusting all together let the short-baseline frames pull the keyframes (measured
-            # on teddy: keyframe ATE 1.36 cm alone, 2.17 cm jointly)
-            pairs: dict = {}
-            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"], cache=pairs)
-            w2c_kf, K_ba, rms, n_obs = twoview.bundle_adjust_poses(
-                stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal)
+            # 1) the keyframes (wide baselines) on their flow tracks
+            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"])
+            w2c_kf, K_ba, rms, n_obs, structure = twoview.bundle_adjust_poses(
+                stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal,
+                return_structure=True)
             kf_ba = {k: _invert(T) for k, T in zip(keyframes, w2c_kf)}
-            observed = list(keyframes)
-            if extra_views:
-                stars = twoview.keyframe_stars(images, keyframes, span, extra_views=extra_views,
-                                               preset=cfg["flow"]["preset"], cache=pairs)
-                observed = sorted({s.ref for s in stars} | {v for s in stars for v in s.views} | set(keyframes))
-                # the other frames start from their tracked pose relative to their keyframe
-                start = {f: _invert(rel[f] @ _invert(kf_ba[ref_of[f]])) for f in observed}
-                w2c_ba, _, _, _ = twoview.bundle_adjust_poses(
-                    stars, observed, np.stack([_invert(start[f]) for f in observed]), K_ba, fix_focal=True,
-                    fixed_frames=keyframes)
-            else:
-                w2c_ba = w2c_kf
+            # 2) every other frame: motion-only PnP against the adjusted points of its reference
+            # keyframe, observed through its flow from that keyframe on the same grid (a joint
+            # adjustment of all frames let the short-baseline frames pull the keyframes: teddy
+            # keyframe ATE 1.36 cm alone, 2.17 cm jointly; this is also ~40 s cheaper)
+            points = {ref: (pts, z, good) for ref, pts, z, good in structure}
+            ba_c2w = dict(kf_ba)
+            for ref, views in extra_views.items():
+                if ref not in points:
+                    continue
+                pts, z, good = points[ref]
+                idx = twoview.grid_index(pts, w)
+                X = frontend._lift_dense(z, pts, K_ba)[good]
+                for f, obs, usable in views:
+                    sel = usable[idx[good]]
+                    g = frontend.pnp_points(X[sel], obs[idx[good]][sel].astype(np.float64), K_ba, rel[f])
+                    if g.ok:
+                        ba_c2w[f] = _invert(g.T_rt @ _invert(kf_ba[ref]))
+            observed = sorted(ba_c2w)
+            w2c_ba = [_invert(ba_c2w[f]) for f in observed]
         except InputError as err:
             log(f"warning: bundle adjustment skipped: {err}")
         else:

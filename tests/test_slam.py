@@ -267,3 +267,15 @@ def test_slam_step_scans_and_is_deterministic():
     np.testing.assert_allclose(np.asarray(s_scan.pool.gaussians.means), np.asarray(s_loop.pool.gaussians.means), atol=1e-5)
     assert int(o_scan.n_active[1]) == int(outs[1].n_active) > 0
     assert np.isfinite(float(outs[1].track_loss)) and int(outs[1].track_iters) > 0
+
+
+def test_grid_index_addresses_the_grid_observations(room):
+    from rosejax.geometry.twoview import grid_index, grid_observations
+    from rosejax.geometry.epipolar import sample_correspondences
+
+    fl, _ = _flow_result(room, 0, 3)
+    obs, usable = grid_observations(fl)
+    pts, obs_ref, _ = sample_correspondences(fl.flow, fl.confidence, max_points=64 * 48, min_confidence=-1.0)
+    sub = np.array([3, 17, len(pts) - 1])
+    np.testing.assert_array_equal(grid_index(pts[sub], 64), sub)
+    np.testing.assert_allclose(obs[grid_index(pts[sub], 64)], obs_ref[sub], atol=1e-5)

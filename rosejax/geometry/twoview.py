@@ -1168,6 +1168,15 @@ def grid_observations(flow: flowmod.FlowResult) -> tuple[np.ndarray, np.ndarray]
     return obs.astype(np.float32), conf > MIN_FLOW_CONFIDENCE
 
 
+def grid_index(pts: np.ndarray, width: int) -> np.ndarray:
+    """Index of grid pixels (N, 2) in the order of :func:`grid_observations`."""
+    step = epipolar.grid_step(width)
+    off = step // 2
+    n_u = len(range(off, width, step))
+    u, v = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    return ((v - off) // step) * n_u + (u - off) // step
+
+
 def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span: int, *,
                    extra_views: dict | None = None, views_per_star: int = 7,
                    preset: str = flowmod.DEFAULT_PRESET, max_points: int = STAR_POINTS,
@@ -1213,6 +1222,7 @@ def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span:
 
 def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: np.ndarray,
                         K: np.ndarray, *, fix_focal: bool = True, fixed_frames: Sequence[int] = (),
+                        return_structure: bool = False,
                         loss_scale: float = REFINE_LOSS_SCALE_PX,
                         outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
                         focal_range_w: tuple[float, float] = FOCAL_RANGE_W):
@@ -1224,7 +1234,8 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
     point: pixel rows are rescaled by fx / fy so that one focal describes both axes.
     fixed_frames: frames whose poses are held (e.g. keyframes adjusted before, when the other
     frames are added: each then gets a motion-only solve against them).
-    Returns (w2c (F, 4, 4), K (3, 3), rms px, observations used).
+    Returns (w2c (F, 4, 4), K (3, 3), rms px, observations used), plus with return_structure a
+    list of (reference frame, pts (N, 2), depth (N,) in the reference camera, usable (N,)) per star.
     """
     w2c0 = np.asarray(w2c0, np.float64)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -1271,4 +1282,16 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
     K_new = np.array([[f, 0, cx], [0, f / ry, cy], [0, 0, 1.0]])
     n_obs = int(used.sum())
     rms = math.sqrt(float((r ** 2).sum()) / max(n_obs, 1) / 2)
-    return w2c, K_new, rms, n_obs
+    if not return_structure:
+        return w2c, K_new, rms, n_obs
+    # the adjusted structure: each star's points with their depth in the reference camera (the
+    # rescaled rows describe the same rays, so z is the physical depth)
+    R_ji, t_ji = _relative_poses(prob, x)
+    structure = []
+    for s_i, star in enumerate(kept):
+        n_pts = len(star.pts)
+        rho, _ = _project_star(f, (cx, cy), pts[s_i], obs[s_i], used[s_i], R_ji[s_i], t_ji[s_i])
+        rho = rho[:n_pts]
+        good = used[s_i, :, :n_pts].any(0) & (rho > RHO_MIN)
+        structure.append((star.ref, star.pts, np.where(good, 1.0 / np.maximum(rho, RHO_MIN), 0.0), good))
+    return w2c, K_new, rms, n_obs, structure
