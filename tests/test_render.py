@@ -8,7 +8,7 @@ import pytest
 
 from rosejax import Camera, Gaussians
 from rosejax.errors import InputError
-from rosejax.render import render, render_with_capacity, required_capacity
+from rosejax.render import native, render, render_with_capacity, required_capacity
 from rosejax.render.reference import render_reference
 from tests.helpers import random_gaussians, small_camera, tilted_pose
 
@@ -220,3 +220,86 @@ def test_host_and_xla_binning_agree():
         if cap >= need:
             for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _bins_equal(a, b, what):
+    for name, x, y in zip(("gaussian_ids", "tile_start", "tile_count", "n_intersections"),
+                          jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f"{what}: {name}")
+
+
+def _three_binnings(means2d, depths, ext, visible, w, h, cap):
+    from rosejax.render.rasterize import bin_gaussians_host, bin_gaussians_xla
+
+    args = (means2d, depths, ext, visible)
+    return tuple(jax.jit(lambda *a, f=f: f(*a, w, h, cap))(*args)
+                 for f in (native.bin_native, bin_gaussians_host, bin_gaussians_xla))
+
+
+needs_native = pytest.mark.skipif(not native.available(), reason=f"native library: {native.info().get('reason')}")
+
+
+@needs_native
+@pytest.mark.compiled
+def test_native_binning_matches_numpy_and_xla():
+    """The C binning gives the numpy and XLA binnings' lists exactly, overflowing buffers included
+    (the same front-most slots are kept)."""
+    from rosejax.render.project import footprint_extent, project
+
+    g, cam = random_gaussians(300, seed=12, scale=(0.01, 0.3)), small_camera(70, 45)
+    p = project(g, tilted_pose(), cam)
+    ext = footprint_extent(p)
+    need = int(required_capacity(g, tilted_pose(), cam))
+    for cap in (need, need + 100, need // 2, 1, 0):
+        c, host, xla = _three_binnings(p.means2d, p.depths, ext, p.visible, 70, 45, cap)
+        assert int(c.n_intersections) == need
+        _bins_equal(c, host, f"C vs numpy, capacity {cap}")
+        _bins_equal(c, xla, f"C vs XLA, capacity {cap}")
+
+
+@needs_native
+@pytest.mark.compiled
+def test_native_binning_ties_and_special_depths():
+    """Depth ties keep the Gaussian index order; -0.0 equals 0.0; NaNs sort last; invisible and
+    off-image Gaussians are not listed."""
+    r = np.random.default_rng(3)
+    n, w, h = 64, 37, 29
+    means2d = jnp.asarray(np.c_[r.uniform(-10, w + 10, n), r.uniform(-10, h + 10, n)], jnp.float32)
+    ext = jnp.asarray(r.uniform(0.5, 12.0, (n, 2)), jnp.float32)
+    depths = np.round(r.uniform(-1, 3, n), 0).astype(np.float32)  # many exact ties
+    depths[:6] = [0.0, -0.0, np.nan, -np.nan, np.inf, -np.inf]
+    depths[10:14] = [-0.0, 0.0, np.nan, 0.0]
+    visible = jnp.asarray(r.uniform(size=n) > 0.15)
+    need = None
+    for cap in (4096, 60):
+        c, host, xla = _three_binnings(means2d, jnp.asarray(depths), ext, visible, w, h, cap)
+        need = int(host.n_intersections)
+        _bins_equal(c, host, f"C vs numpy, capacity {cap}")
+        _bins_equal(c, xla, f"C vs XLA, capacity {cap}")
+    assert need > 60  # the second capacity really overflowed
+
+
+@needs_native
+def test_native_binning_thread_count_and_render_path(monkeypatch):
+    """Same lists on 1, 2 and 3 threads (the per-thread counting sort), and render uses it."""
+    from rosejax.render.rasterize import _bin_numpy
+
+    r = np.random.default_rng(4)
+    n, ntx, nty = 500, 9, 7
+    x0 = r.integers(0, ntx, n).astype(np.int32)
+    y0 = r.integers(0, nty, n).astype(np.int32)
+    wd = np.minimum(r.integers(0, 5, n), ntx - x0).astype(np.int32)
+    ht = np.minimum(r.integers(0, 4, n), nty - y0).astype(np.int32)
+    depths = np.round(r.uniform(1, 2, n), 2).astype(np.float32)
+    need = int(np.sum(wd.astype(np.int64) * ht))
+    for cap in (need, need // 3):
+        ref = _bin_numpy(x0, y0, wd, ht, depths, ntx, ntx * nty, cap)
+        for threads in (1, 2, 3):
+            out = native._bin_host(x0, y0, wd, ht, depths, ntx=ntx, n_tiles=ntx * nty, capacity=cap, threads=threads)
+            for x, y in zip(out, ref):
+                np.testing.assert_array_equal(x, y, err_msg=f"threads {threads}, capacity {cap}")
+    calls = []
+    real = native._bin_host
+    monkeypatch.setattr(native, "_bin_host", lambda *a, **k: calls.append(1) or real(*a, **k))
+    render(random_gaussians(12, seed=11, d=2), tilted_pose(), small_camera(20, 13), check=False)
+    assert calls

@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 from rosejax.errors import InputError
 from rosejax.render.project import footprint_extent, project
 from rosejax.render import native
-from rosejax.render.rasterize import bin_gaussians, count_intersections
+from rosejax.render.rasterize import count_intersections
 from rosejax.types import Camera, Gaussians
 
 
@@ -63,7 +63,8 @@ def render_with_capacity(
     """
     w, h = camera.width, camera.height
     proj, ext = _projected_extent(gaussians, world_to_camera, camera)
-    bins = bin_gaussians(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
+    # C binning on the CPU when it was built, numpy / XLA otherwise (identical lists)
+    bins = native.bin_auto(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
     d = gaussians.features.shape[1]
     values = jnp.concatenate([gaussians.colors, proj.depths[:, None], gaussians.features], axis=1)
     # C kernel on the CPU when it was built (ROSEJAX_NATIVE=0 turns it off), pure JAX elsewhere;

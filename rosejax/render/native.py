@@ -1,10 +1,15 @@
-"""Native (C, OpenMP) CPU compositing: the same function as ``rasterize.composite``.
+"""Native (C, OpenMP) CPU compositing and binning: the same functions as ``rasterize.composite``
+and ``rasterize.bin_gaussians``.
 
 ``composite_native`` has the signature and the outputs of ``rasterize.composite`` and is a
 ``jax.custom_vjp`` whose forward and backward run the C kernels of ``_native/raster.c``
 through ``jax.pure_callback`` (so it works under jit, grad, vmap and scan, on the CPU only).
 ``composite_auto`` picks it on the CPU when the library is built and the pure-JAX
 ``rasterize.composite`` everywhere else (``jax.lax.platform_dependent``).
+
+``bin_native`` gives exactly the lists of ``rasterize.bin_gaussians`` (numpy / XLA: the slow
+references) with a C radix sort of the depths and a counting sort by tile; ``bin_auto`` picks
+it on the CPU when the library is built.
 
 The library is the optional extension module ``rosejax.render._rasterc`` built by setup.py;
 ``available()`` says whether it was built and loads, ``info()`` what it runs. Environment (read
@@ -25,12 +30,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from rosejax.constants import ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN
-from rosejax.render.rasterize import TileBins, composite, tile_grid
+from rosejax.render.rasterize import TileBins, bin_gaussians, bin_gaussians_xla, composite, tile_grid, tile_ranges
 
-__all__ = ["available", "composite_auto", "composite_native", "info", "set_isa"]
+__all__ = ["available", "bin_auto", "bin_native", "composite_auto", "composite_native", "info", "set_isa"]
 
 _MODULE = "rosejax.render._rasterc"
-_ABI_VERSION = 1
+_ABI_VERSION = 2
 _ENABLED = os.environ.get("ROSEJAX_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
 
 _LIB: ctypes.CDLL | None = None
@@ -69,6 +74,8 @@ def _load() -> None:
     lib.rj_composite_fwd.restype = ctypes.c_int
     lib.rj_composite_bwd.argtypes = common + [p] * 8
     lib.rj_composite_bwd.restype = ctypes.c_int
+    lib.rj_bin.argtypes = [p, p, p, p, p, i64, i32, i64, i64, i32, p, p, p, p]
+    lib.rj_bin.restype = ctypes.c_int
     lib.rj_isa.restype = ctypes.c_char_p
     lib.rj_set_isa.argtypes = [ctypes.c_int]
     lib.rj_set_num_threads.argtypes = [ctypes.c_int]
@@ -134,7 +141,7 @@ def _scene_args(means2d, conics, opac, values, ids, start, count, width, height)
 def _check(rc: int, what: str) -> None:
     if rc:
         reason = {1: "bad sizes", 2: "tile_start / tile_count do not match the image's tile grid",
-                  3: "out of memory"}.get(rc, f"error {rc}")
+                  3: "out of memory", 4: "a tile box lies outside the tile grid"}.get(rc, f"error {rc}")
         raise RuntimeError(f"native {what}: {reason}")
 
 
@@ -158,8 +165,51 @@ def _bwd_host(means2d, conics, opac, values, ids, start, count, acc, t_final, g_
     return out
 
 
+def _bin_host(x0, y0, w, h, depths, *, ntx, n_tiles, capacity, threads=0):
+    x0, y0, w, h, depths = _i32(x0), _i32(y0), _i32(w), _i32(h), _f32(depths)
+    ids = np.empty(capacity, np.int32)
+    start = np.empty(n_tiles, np.int32)
+    count = np.empty(n_tiles, np.int32)
+    total = np.zeros(1, np.int32)
+    _check(_LIB.rj_bin(x0.ctypes.data, y0.ctypes.data, w.ctypes.data, h.ctypes.data, depths.ctypes.data,
+                       depths.shape[0], ntx, n_tiles, capacity, threads, ids.ctypes.data, start.ctypes.data,
+                       count.ctypes.data, total.ctypes.data), "binning")
+    return ids, start, count, total[0]
+
+
 # ----------------------------------------------------------------------------------------------
 # JAX side
+
+def bin_native(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
+    """``rasterize.bin_gaussians`` computed by the C binning (CPU only): identical lists, slots
+    and counts (a radix sort of the depths and a counting sort by tile, in one host callback)."""
+    if _LIB is None:
+        raise RuntimeError(f"the native kernels are not available: {_WHY_NOT}")
+    if jnp.result_type(depths) != jnp.float32:
+        raise TypeError(f"bin_native sorts float32 depths, got {jnp.result_type(depths)} (bin_auto handles that)")
+    ntx, nty = tile_grid(width, height)
+    n_tiles = ntx * nty
+    x0, y0, w, h = tile_ranges(means2d, extent, visible, width, height)
+    shapes = (jax.ShapeDtypeStruct((capacity,), jnp.int32), jax.ShapeDtypeStruct((n_tiles,), jnp.int32),
+              jax.ShapeDtypeStruct((n_tiles,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
+    fn = functools.partial(_bin_host, ntx=ntx, n_tiles=n_tiles, capacity=capacity)
+    ids, start, count, total = jax.pure_callback(
+        fn, shapes, x0, y0, w, h, jax.lax.stop_gradient(depths), vmap_method="sequential")
+    return TileBins(ids, start, count, total)
+
+
+def bin_auto(means2d, depths, extent, visible, width: int, height: int, capacity: int) -> TileBins:
+    """The C binning on the CPU when the library is available, ``rasterize.bin_gaussians``
+    (numpy on the CPU, XLA elsewhere) otherwise."""
+    if _LIB is None or means2d.shape[0] == 0 or jnp.result_type(depths) != jnp.float32:
+        # (float64 depths under x64: the kernel sorts float32 keys, which could merge distinct depths)
+        return bin_gaussians(means2d, depths, extent, visible, width, height, capacity)
+    return jax.lax.platform_dependent(
+        means2d, depths, extent, visible,
+        cpu=lambda *a: bin_native(*a, width, height, capacity),
+        default=lambda *a: bin_gaussians_xla(*a, width, height, capacity),
+    )
+
 
 def _fwd_call(means2d, conics, opac, values, bins: TileBins, width: int, height: int):
     ch = values.shape[1]

@@ -56,7 +56,7 @@
 #include <immintrin.h>
 #endif
 
-#define RJ_ABI_VERSION 1
+#define RJ_ABI_VERSION 2
 #define TILE 8
 #define FWD_BATCH 32 /* Gaussians per phase-1 / phase-2 round of the forward */
 #define BWD_BATCH 16 /* ... of the backward (its per-pair records are larger) */
@@ -498,6 +498,226 @@ EXPORT int rj_composite_bwd(const float *means, const float *conics, const float
     free(cull);
     return failed ? 3 : 0;
 }
+
+/* ------------------------------------------------------------------------------------------ */
+/*
+ * Binning (rasterize.bin_gaussians): every Gaussian with a non-empty tile box [x0, x0 + w) x
+ * [y0, y0 + h) is listed in each tile of its box; the lists are tile-major and, within a tile,
+ * front to back by depth, ties by Gaussian index (numpy's stable argsort of the depths: -0.0
+ * equals 0.0, NaNs last). Slots are assigned in (depth rank, row-major position in the box)
+ * order and cut at the capacity, exactly as the numpy / XLA binning does, so an overflowing
+ * buffer holds the same (front-most) intersections.
+ *
+ * Work: a stable LSD radix sort of the depth keys of the listed Gaussians (3 passes of 11
+ * bits), the slot prefix sum, then a counting sort by tile over K chunks of consecutive ranks:
+ * each chunk's tile counts (whole boxes through a 2D difference array), their prefix sums in
+ * (tile, chunk) order, and each chunk's fill. The result does not depend on K or on the
+ * number of threads.
+ */
+
+/* a float depth as a uint32 in the order of numpy's sort: -0.0 == 0.0, every NaN equal and last */
+static inline uint32_t depth_key(float f) {
+    if (f != f) return 0xFFFFFFFFu;
+    if (f == 0.0f) f = 0.0f;
+    uint32_t u;
+    memcpy(&u, &f, sizeof u);
+    return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+
+#define SORT_BITS 11
+#define SORT_BUCKETS (1 << SORT_BITS)
+
+/* stable sort of (key, idx) by key; tmp_* are scratch of the same sizes; the result in key / idx */
+static void radix_sort_keys(uint32_t *key, int32_t *idx, uint32_t *tmp_key, int32_t *tmp_idx, int64_t m,
+                            int64_t *hist /* 3 * SORT_BUCKETS */) {
+    memset(hist, 0, sizeof(int64_t) * 3 * SORT_BUCKETS);
+    for (int64_t i = 0; i < m; i++) {
+        const uint32_t k = key[i];
+        hist[k & (SORT_BUCKETS - 1)]++;
+        hist[SORT_BUCKETS + ((k >> SORT_BITS) & (SORT_BUCKETS - 1))]++;
+        hist[2 * SORT_BUCKETS + (k >> (2 * SORT_BITS))]++;
+    }
+    uint32_t *ka = key, *kb = tmp_key;
+    int32_t *ia = idx, *ib = tmp_idx;
+    for (int p = 0; p < 3; p++) {
+        int64_t *hp = hist + (size_t)p * SORT_BUCKETS;
+        const int shift = p * SORT_BITS;
+        const uint32_t kmask = p == 2 ? 0xFFFFFFFFu : (uint32_t)(SORT_BUCKETS - 1);
+        if (m == 0 || hp[(ka[0] >> shift) & kmask] == m) continue; /* one digit for all: nothing moves */
+        int64_t run = 0;
+        for (int b = 0; b < SORT_BUCKETS; b++) {
+            const int64_t c = hp[b];
+            hp[b] = run;
+            run += c;
+        }
+        for (int64_t i = 0; i < m; i++) {
+            const int64_t pos = hp[(ka[i] >> shift) & kmask]++;
+            kb[pos] = ka[i];
+            ib[pos] = ia[i];
+        }
+        uint32_t *kt = ka;
+        ka = kb;
+        kb = kt;
+        int32_t *it = ia;
+        ia = ib;
+        ib = it;
+    }
+    if (ka != key) {
+        memcpy(key, ka, sizeof(uint32_t) * (size_t)m);
+        memcpy(idx, ia, sizeof(int32_t) * (size_t)m);
+    }
+}
+
+/* the slots [0, lim) of one Gaussian's box, row-major: F(tile) for each */
+#define RJ_BOX_TILES(x0_, y0_, w_, h_, lim_, ntx_, F)                                 \
+    do {                                                                             \
+        int64_t left_ = (lim_);                                                      \
+        for (int64_t yy_ = 0; yy_ < (h_) && left_ > 0; yy_++) {                      \
+            const int64_t base_ = ((y0_) + yy_) * (int64_t)(ntx_) + (x0_);           \
+            const int64_t ww_ = (w_) < left_ ? (w_) : left_;                         \
+            for (int64_t xx_ = 0; xx_ < ww_; xx_++) F(base_ + xx_);                  \
+            left_ -= ww_;                                                            \
+        }                                                                            \
+    } while (0)
+
+/* with threads = 0: below this many intersections the binning runs on one thread */
+#define BIN_PARALLEL_MIN 262144
+
+/* first r in [lo, hi) with off[r] >= target (hi if none) */
+static int64_t first_at_least(const int64_t *off, int64_t lo, int64_t hi, int64_t target) {
+    while (lo < hi) {
+        const int64_t mid = lo + (hi - lo) / 2;
+        if (off[mid] < target) lo = mid + 1;
+        else hi = mid;
+    }
+    return lo;
+}
+
+/*
+ * returns 0 on success, 1 bad sizes, 3 out of memory, 4 a tile box outside the grid.
+ * Outputs: ids (cap; slots past the end 0), tstart / tcount (n_tiles), total (the required
+ * capacity, saturated at 2^31 - 1). threads: 0 picks (one thread for small views), k > 0
+ * splits the work in k chunks over up to k threads (tests: the result is the same for any k).
+ */
+EXPORT int rj_bin(const int32_t *x0, const int32_t *y0, const int32_t *w, const int32_t *h,
+                  const float *depths, int64_t n, int32_t ntx, int64_t n_tiles, int64_t cap, int32_t threads,
+                  int32_t *ids, int32_t *tstart, int32_t *tcount, int32_t *total_out) {
+    if (n < 0 || n > INT32_MAX || ntx < 1 || n_tiles < 0 || n_tiles % ntx || cap < 0 || cap > INT32_MAX) return 1;
+    const int64_t nty = n_tiles / ntx;
+    /* the listed Gaussians and their intersections */
+    int64_t m = 0, total = 0;
+    for (int64_t i = 0; i < n; i++) {
+        if (w[i] <= 0 || h[i] <= 0) continue;
+        if (x0[i] < 0 || y0[i] < 0 || (int64_t)x0[i] + w[i] > ntx || (int64_t)y0[i] + h[i] > nty) return 4;
+        m++;
+        total += (int64_t)w[i] * h[i];
+    }
+    const int64_t used = total < cap ? total : cap; /* the slots in use */
+    int nk = 1; /* chunks of ranks, one per thread */
+    if (threads > 0) nk = threads;
+#ifdef _OPENMP
+    else if (used >= BIN_PARALLEL_MIN) nk = omp_get_max_threads();
+#endif
+    if (nk < 1) nk = 1;
+    const int64_t dstride = (int64_t)ntx + 1, dsize = (nty + 1) * dstride;
+    uint32_t *key = (uint32_t *)malloc(sizeof(uint32_t) * 2 * (size_t)(m > 0 ? m : 1));
+    int32_t *idx = (int32_t *)malloc(sizeof(int32_t) * 2 * (size_t)(m > 0 ? m : 1));
+    int64_t *off = (int64_t *)malloc(sizeof(int64_t) * (size_t)(m + 1));
+    int64_t *hist = (int64_t *)malloc(sizeof(int64_t) * 3 * SORT_BUCKETS);
+    int64_t *cur = (int64_t *)malloc(sizeof(int64_t) * (size_t)nk * (size_t)(n_tiles > 0 ? n_tiles : 1));
+    int32_t *diff = (int32_t *)malloc(sizeof(int32_t) * (size_t)nk * (size_t)dsize);
+    int64_t *rank_lo = (int64_t *)malloc(sizeof(int64_t) * (size_t)(nk + 1));
+    int err = 0;
+    if (!key || !idx || !off || !hist || !cur || !diff || !rank_lo) {
+        err = 3;
+        goto done;
+    }
+    for (int64_t i = 0, j = 0; i < n; i++) {
+        if (w[i] <= 0 || h[i] <= 0) continue;
+        key[j] = depth_key(depths[i]);
+        idx[j++] = (int32_t)i;
+    }
+    radix_sort_keys(key, idx, key + m, idx + m, m, hist);
+    /* first slot of each rank; the ranks with a slot below `used` */
+    off[0] = 0;
+    for (int64_t r = 0; r < m; r++) off[r + 1] = off[r] + (int64_t)w[idx[r]] * h[idx[r]];
+    const int64_t m_used = first_at_least(off, 0, m, used);
+    /* chunk k: the ranks whose first slot lies in [used k / nk, used (k + 1) / nk) */
+    rank_lo[0] = 0;
+    rank_lo[nk] = m_used;
+    for (int k = 1; k < nk; k++) rank_lo[k] = first_at_least(off, rank_lo[k - 1], m_used, used * k / nk);
+#pragma omp parallel num_threads(nk) if (nk > 1)
+    {
+#pragma omp for schedule(static)
+        for (int k = 0; k < nk; k++) {
+            /* whole boxes: +1 over a rectangle is four updates of a difference array */
+            int32_t *df = diff + (size_t)k * (size_t)dsize;
+            memset(df, 0, sizeof(int32_t) * (size_t)dsize);
+            int64_t r = rank_lo[k];
+            for (; r < rank_lo[k + 1] && off[r + 1] <= used; r++) {
+                const int64_t g = idx[r];
+                const int64_t a = (int64_t)y0[g] * dstride + x0[g], b = a + (int64_t)h[g] * dstride;
+                df[a]++;
+                df[a + w[g]]--;
+                df[b]--;
+                df[b + w[g]]++;
+            }
+            int64_t *cnt = cur + (size_t)k * (size_t)n_tiles;
+            for (int64_t ty = 0; ty < nty; ty++) { /* 2D prefix sums, row by row */
+                int32_t *row = df + ty * dstride;
+                int32_t run = 0;
+                for (int64_t tx = 0; tx < ntx; tx++) {
+                    run += row[tx];
+                    row[tx] = run + (ty ? row[tx - dstride] : 0);
+                    cnt[ty * ntx + tx] = row[tx];
+                }
+            }
+            for (; r < rank_lo[k + 1]; r++) { /* the box cut by the capacity, tile by tile */
+                const int64_t g = idx[r];
+#define RJ_COUNT(t) cnt[t]++
+                RJ_BOX_TILES(x0[g], y0[g], w[g], h[g], used - off[r], ntx, RJ_COUNT);
+#undef RJ_COUNT
+            }
+        }
+        /* (implicit barrier) list starts; cur becomes each chunk's write position per tile */
+#pragma omp single
+        {
+            int64_t run = 0;
+            for (int64_t t = 0; t < n_tiles; t++) {
+                tstart[t] = (int32_t)run;
+                for (int k = 0; k < nk; k++) {
+                    int64_t *c = cur + (size_t)k * (size_t)n_tiles + t;
+                    const int64_t cnt = *c;
+                    *c = run;
+                    run += cnt;
+                }
+                tcount[t] = (int32_t)(run - tstart[t]);
+            }
+        }
+#pragma omp for schedule(static)
+        for (int k = 0; k < nk; k++) {
+            int64_t *pos = cur + (size_t)k * (size_t)n_tiles;
+            for (int64_t r = rank_lo[k]; r < rank_lo[k + 1]; r++) {
+                const int32_t g = idx[r];
+#define RJ_FILL(t) ids[pos[t]++] = g
+                RJ_BOX_TILES(x0[g], y0[g], w[g], h[g], used - off[r], ntx, RJ_FILL);
+#undef RJ_FILL
+            }
+        }
+    }
+    if (cap > used) memset(ids + used, 0, sizeof(int32_t) * (size_t)(cap - used));
+    *total_out = total > INT32_MAX ? INT32_MAX : (int32_t)total;
+done:
+    free(key);
+    free(idx);
+    free(off);
+    free(hist);
+    free(cur);
+    free(diff);
+    free(rank_lo);
+    return err;
+}
+#undef RJ_BOX_TILES
 
 /* ------------------------------------------------------------------------------------------ */
 /* the (empty) Python module: it only exists so that setuptools builds and installs the library */
