@@ -41,6 +41,10 @@ from rosejax.types import Camera
 REFERENCE_WIDTH: int = 320
 #: files in SEQ_DIR/depth_prior/ (see README "Depth priors")
 DEPTH_PRIOR_DIR: str = "depth_prior"
+#: seed of OpenCV's global random generator for a run (PnP / F RANSAC): runs are repeatable
+RANSAC_SEED: int = 0
+#: the intersection buffer stops doubling here (2^28 entries: ~3 GB of buffers)
+MAX_CAPACITY: int = 1 << 28
 #: a tracking step whose loss exceeds this multiple of the running median is reported
 LOSS_ALARM_FACTOR: float = 3.0
 
@@ -232,6 +236,9 @@ class Stepper:
             new_state, out = slam_step(state, inputs, self.params)
             if not bool(out.overflow):
                 return new_state, out
+            if self.params.capacity >= MAX_CAPACITY:
+                raise InputError(f"frame {int(inputs.frame_id)}: more than {MAX_CAPACITY} Gaussian-tile intersections; "
+                                 "lower data.size or raise mapping.seed_stride")
             self.params = dataclasses.replace(self.params, capacity=self.params.capacity * 2)
 
 
@@ -262,6 +269,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     """The whole job on an opened sequence (see module doc). ``progress(i, n, info)`` is called
     after every frame."""
     validate_config(cfg)
+    cv2.setRNGSeed(RANSAC_SEED)  # OpenCV's RANSAC (PnP, F) draws from its global generator
     timings = {"init": 0.0, "flow": 0.0, "step_track": 0.0, "step_map": 0.0, "ba": 0.0, "refine": 0.0}
     frame_ms: dict[str, list] = {"flow": [], "track": [], "keyframe": []}
     n = len(seq)

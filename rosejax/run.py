@@ -40,13 +40,15 @@ def _progress_bar(enabled: bool):
         return None, lambda: None
     from tqdm import tqdm
 
-    bar = {"bar": None}
+    bar = {"bar": None, "loss": float("nan")}
 
     def update(i, n, info):
         if bar["bar"] is None:
             bar["bar"] = tqdm(total=n, initial=i, unit="frame", dynamic_ncols=True, file=sys.stderr)
         bar["bar"].n = i + 1
-        bar["bar"].set_postfix(loss=f"{info['loss']:.4f}", kf=info["keyframes"], gs=info["gaussians"], refresh=False)
+        if info["loss"] == info["loss"]:  # frames without photometric tracking report NaN: keep the last
+            bar["loss"] = info["loss"]
+        bar["bar"].set_postfix(loss=f"{bar['loss']:.4f}", kf=info["keyframes"], gs=info["gaussians"], refresh=False)
         bar["bar"].refresh()
 
     def close():
