@@ -28,6 +28,10 @@ from rosejax.config import load_config, save_config
 from rosejax.errors import InputError, cli_main
 
 DEMO_FRAMES = 48
+#: the mesh fuses rendered depth up to this multiple of the median keyframe depth
+MESH_MAX_DEPTH = 4.0
+#: attempts at doubling the TSDF voxel when the volume would be too large
+MESH_RETRIES = 4
 
 
 def calibration_arg(value: str):
@@ -107,8 +111,18 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
         if cfg["mesh"]["enabled"]:
             valid = result.kf_depths > 0
             med = float(np.median(result.kf_depths[valid])) if valid.any() else 1.0
-            mesh = tsdf_fusion(result.kf_depths, result.kf_c2w, np.asarray(result.camera.K, np.float64),
-                               voxel_size=cfg["mesh"]["voxel"] * med)
+            voxel = cfg["mesh"]["voxel"] * med
+            for _ in range(MESH_RETRIES):
+                try:
+                    mesh = tsdf_fusion(result.kf_depths, result.kf_c2w, np.asarray(result.camera.K, np.float64),
+                                       voxel_size=voxel, max_depth=MESH_MAX_DEPTH * med)
+                    break
+                except InputError as err:  # a scene far larger than its median depth: coarser voxels
+                    if "exceeds" not in str(err):
+                        raise
+                    voxel *= 2
+            else:
+                raise InputError(f"mesh: the scene is too large for a TSDF at {voxel:.3g} voxels; set mesh.enabled=false")
             mesh.export(tmp / "mesh.ply")
         save_config(cfg, tmp / "config.yaml")
         metrics = dict(mode=result.mode, focal_source=result.focal_source, frames=n,
