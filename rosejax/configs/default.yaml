@@ -12,7 +12,7 @@ prior:
 init:
   calib_frames: 60        # frames at the start used to self-calibrate the focal length
   calib_max_width: 640    # self-calibration runs at min(native, this) width
-  max_gap: 60             # the initialisation pair is searched within this many frames
+  max_gap: 200            # the initialisation pair is searched within this many frames (slow starts: M3DGR needs 73)
 flow:
   preset: medium          # OpenCV DIS preset: ultrafast, fast, medium
 keyframes:
