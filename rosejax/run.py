@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -26,6 +25,7 @@ import numpy as np
 
 from rosejax.config import load_config, save_config
 from rosejax.errors import InputError, cli_main
+from rosejax.io.atomic import atomic_directory
 
 DEMO_FRAMES = 48
 #: the mesh fuses rendered depth up to this multiple of the median keyframe depth
@@ -72,9 +72,7 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
 
     seq = result.sequence
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_directory(out) as tmp:
         n = len(seq)
         # every input frame gets a pose: a frame that could not be read takes its predecessor's
         c2w_all = np.tile(np.eye(4), (n, 1, 1))
@@ -144,12 +142,6 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
         metrics.update(extra or {})
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         (tmp / "log.txt").write_text("\n".join(log_lines) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return metrics
 
 

@@ -1180,7 +1180,7 @@ def grid_index(pts: np.ndarray, width: int) -> np.ndarray:
 def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span: int, *,
                    extra_views: dict | None = None, views_per_star: int = 7,
                    preset: str = flowmod.DEFAULT_PRESET, max_points: int = STAR_POINTS,
-                   seed: int = epipolar.RNG_SEED, cache: dict | None = None) -> list[Star]:
+                   seed: int = epipolar.RNG_SEED) -> list[Star]:
     """Stars of a keyframe sequence: keyframe i as reference, the next ``span`` keyframes as
     views (direct flows, so tracks do not drift). images[i] is keyframe frame_ids[i].
 
@@ -1188,24 +1188,19 @@ def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span:
     observed on the grid of :func:`grid_observations` by the flow from that keyframe. A star
     with more than ``views_per_star`` views is split into several stars of the same reference,
     each with the keyframe views (they fix the points' depths) and a share of the others.
-    cache: a dict that keeps the keyframe pairs' observations for a later call.
     """
     dis = flowmod.make_dis(preset)
-    cache = {} if cache is None else cache
     extra_views = extra_views or {}
     stars = []
     for a in range(len(images)):
         observations = {}
         for b in range(a + 1, min(len(images), a + span + 1)):
             pair = (frame_ids[a], frame_ids[b])
-            if pair not in cache:
-                try:
-                    geo = pair_geometry(images[a], images[b], pair, preset=preset, dis=dis)
-                    cache[pair] = (*pair_observations(geo), geo.fundamental.F)
-                except InputError:
-                    cache[pair] = None
-            if cache[pair] is not None:
-                observations[pair] = cache[pair]
+            try:
+                geo = pair_geometry(images[a], images[b], pair, preset=preset, dis=dis)
+            except InputError:
+                continue
+            observations[pair] = (*pair_observations(geo), geo.fundamental.F)
         if not observations:
             continue
         pts = next(iter(observations.values()))[0]

@@ -12,16 +12,14 @@ under a temporary name and renamed at the end.
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from rosejax.errors import InputError, cli_main
+from rosejax.io.atomic import atomic_directory
 
 DEPTH_PNG_SCALE = 5000.0
 #: rendered depth is written where the rendered alpha exceeds this
@@ -84,9 +82,7 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
     w2c = np.linalg.inv(traj.c2w)
     pool = GaussianPool(g, jnp.ones(g.count, bool), jnp.zeros(g.count, jnp.int32))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_directory(out) as tmp:
         (tmp / "depth").mkdir()
         cap = None
         fn = None
@@ -107,12 +103,6 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
                         cv2.cvtColor((color * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(tmp / "depth" / f"{stem}.png"),
                         np.clip(depth * DEPTH_PNG_SCALE + 0.5, 0, 65535).astype(np.uint16))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log(f"rendered {len(rows)} frames at {camera.width}x{camera.height} to {out}/ (depth x{DEPTH_PNG_SCALE:g} in {out / 'depth'}/)")
     return len(rows)
 
