@@ -12,6 +12,7 @@ the refinement.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -28,7 +29,9 @@ from rosejax.errors import InputError
 from rosejax.geometry import flow as flowmod
 from rosejax.geometry import twoview
 from rosejax.io import Sequence, Trajectory, open_sequence
+from rosejax.features import encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
+from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
@@ -66,25 +69,46 @@ class RunResult:
     masks: dict = field(default_factory=dict)  # frame index -> (H, W) bool dynamic (working res)
     capacity: int = 0
     failures: list = field(default_factory=list)
-    #: per-frame milliseconds: flow + PnP, tracking steps, keyframe (tracking + mapping) steps
+    #: per-frame milliseconds: flow + PnP, motion mask, tracking steps, keyframe steps
     frame_ms: dict = field(default_factory=dict)
+    #: per-frame motion-mask statistics (fraction dynamic, evidence, track, I*, ms)
+    mask_log: list = field(default_factory=list)
+    #: (H, W, 3) uint8 PCA picture of the rendered semantic features at each keyframe
+    semantics: list = field(default_factory=list)
+    feature_provider: str = "off"
 
 
-def step_params(cfg: dict) -> tuple[StepParams, RefineParams]:
+def step_params(cfg: dict, semantic: bool = True) -> tuple[StepParams, RefineParams]:
+    """Static step settings from the config. ``semantic``: a feature provider runs (without one
+    the feature terms are exactly 0, so L_sem and L_sc are switched off rather than computed)."""
     t, m, r = cfg["tracking"], cfg["mapping"], cfg["refine"]
     tracking = TrackingConfig(levels=tuple(int(x) for x in t["levels"]), iters=tuple(int(x) for x in t["iters"]),
                               lr_rotation=t["lr_rotation"], lr_translation=t["lr_translation"],
                               lr_exposure=t["lr_exposure"], tau_sil=t["tau_sil"], w_color=t["w_color"],
-                              w_depth=t["w_depth"], w_sem=t["w_sem"], tol=t["tol"])
+                              w_depth=t["w_depth"], w_sem=t["w_sem"] if semantic else 0.0, tol=t["tol"])
     sp = StepParams(tracking=tracking, seed_stride=int(m["seed_stride"]), densify_tau=m["densify_tau"],
                     densify_depth_ratio=m["densify_depth_ratio"], seed_min_confidence=m["seed_min_confidence"],
                     lr_means=m["lr_means"], lr_log_scales=m["lr_log_scales"], lr_quats=m["lr_quats"],
                     lr_opacity_logits=m["lr_opacity_logits"], lr_colors=m["lr_colors"],
                     lr_features=m["lr_features"], w_depth=m["w_depth"], newest_fraction=m["newest_fraction"],
-                    prune_opacity=m["prune_opacity"], prune_relative_size=m["prune_relative_size"])
+                    prune_opacity=m["prune_opacity"], prune_relative_size=m["prune_relative_size"],
+                    w_sem=m["w_sem"] if semantic else 0.0,
+                    w_sc=m["w_sc"] if semantic and m["semantic_consistency"] else 0.0,
+                    sc_factor=int(m["sc_factor"]), sc_every=int(m["sc_every"]), sc_prev_grad=bool(m["sc_prev_grad"]),
+                    occlusion_aware=bool(m["occlusion_aware"]), w_occ=m["w_occ"], occ_gain=m["occ_gain"])
     rp = RefineParams(step=sp, lr_rotation=r["lr_rotation"], lr_translation=r["lr_translation"],
                       lr_focal=r["lr_focal"], refine_poses=r["poses"], refine_focal=r["focal"])
     return sp, rp
+
+
+def mask_config(cfg: dict) -> MaskConfig:
+    """The ``masks`` section as a MaskConfig (unknown keys -> InputError)."""
+    sec = dict(cfg.get("masks") or {})
+    names = {f.name for f in dataclasses.fields(MaskConfig)}
+    bad = sorted(set(sec) - names)
+    if bad:
+        raise InputError(f"config masks.{bad[0]}: unknown key (expected one of {', '.join(sorted(names))})")
+    return MaskConfig(**sec)
 
 
 def validate_config(cfg: dict) -> None:
@@ -110,6 +134,7 @@ def validate_config(cfg: dict) -> None:
     for key, v in cfg["mapping"].items():
         if key.startswith("lr_"):
             need(math.isfinite(v) and 0 <= v < 1, f"mapping.{key}", "a step size in [0, 1)")
+    validate_mask_config(mask_config(cfg))
 
 
 def _get(cfg, dotted):
@@ -204,18 +229,25 @@ def _estimate_camera(seq: Sequence, cfg: dict, cache: FrameCache, log) -> tuple[
 
 
 def _inputs(rgb_u8, depth, conf, static, camera: Camera, cfg_t: TrackingConfig, w2c_guess, affine, *,
-            track: bool, keyframe: bool, map_iters: int, frame_id: int, timestamp: float, track_depth: bool):
+            track: bool, keyframe: bool, map_iters: int, frame_id: int, timestamp: float, track_depth: bool,
+            features=None, feature_dim: int = 1):
+    """One step's StepInputs. ``features`` (H, W, d): the frame's low-dimensional semantic target
+    (d = the Gaussians' feature_dim); None: zeros (H, W, feature_dim), and no tracking L_sem.
+    The tracking levels carry the features only when ``cfg_t.w_sem > 0``."""
     rgb = rgb_u8.astype(np.float32) / 255.0
+    h, w = rgb.shape[:2]
+    feats = np.zeros((h, w, feature_dim), np.float32) if features is None else np.asarray(features, np.float32)
+    track_feats = feats if features is not None and cfg_t.w_sem > 0 else None
     levels = []
     for f in cfg_t.levels:
-        _, tgt = pyramid_targets(rgb, static, depth if track_depth else None, conf if track_depth else None, None,
-                                 camera, f)
+        _, tgt = pyramid_targets(rgb, static, depth if track_depth else None, conf if track_depth else None,
+                                 track_feats, camera, f)
         levels.append(tgt)
     return StepInputs(levels=tuple(levels), rgb=jnp.asarray(rgb), depth=jnp.asarray(depth), confidence=jnp.asarray(conf),
                       static=jnp.asarray(static, jnp.float32), w2c_guess=jnp.asarray(w2c_guess, jnp.float32),
                       affine_guess=jnp.asarray(affine, jnp.float32), track=jnp.bool_(track),
                       keyframe=jnp.bool_(keyframe), map_iters=jnp.int32(map_iters), frame_id=jnp.int32(frame_id),
-                      timestamp=jnp.float32(timestamp), key=jax.random.PRNGKey(frame_id))
+                      timestamp=jnp.float32(timestamp), key=jax.random.PRNGKey(frame_id), features=jnp.asarray(feats))
 
 
 class Stepper:
@@ -240,6 +272,56 @@ class Stepper:
                 raise InputError(f"frame {int(inputs.frame_id)}: more than {MAX_CAPACITY} Gaussian-tile intersections; "
                                  "lower data.size or raise mapping.seed_stride")
             self.params = dataclasses.replace(self.params, capacity=self.params.capacity * 2)
+
+
+@functools.partial(jax.jit, static_argnames=("capacity",))
+def _map_depth(pool: GaussianPool, w2c, camera: Camera, capacity: int):
+    """Depth of the map's surface at a pose, 0 where it is transparent (alpha <= 0.5)."""
+    out = render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=capacity)
+    d = out.depth / jnp.maximum(out.alpha, 1e-6)
+    return jnp.where((out.alpha > 0.5) & jnp.isfinite(d), d, 0.0)
+
+
+def _semantic_model(seq: Sequence, cfg: dict, cache: FrameCache, first: int, log):
+    """(provider, frozen auto-encoder, d_sem) of the ``features`` config, or (None, None, 1)
+    when features are off (the Gaussians then carry one unused feature channel)."""
+    fc = cfg["features"]
+    if not fc["enabled"]:
+        return None, None, 1
+    opts = {}
+    if fc["provider"] in ("auto", "dino"):
+        opts = {k: v for k, v in (fc.get("dino") or {}).items() if v is not None}
+    provider = make_provider(fc["provider"], seq, **opts)
+    stride = max(1, int(fc["ae_stride"]))
+    idx = [i for i in range(first, len(seq), stride) if cache.rgb(i) is not None][: int(fc["ae_frames"])]
+    ae, err = fit_sequence_autoencoder(provider, ((cache.rgb(i), i, seq.stems[i]) for i in idx),
+                                       n_frames=len(idx), samples_per_frame=int(fc["ae_samples_per_frame"]),
+                                       d_sem=int(fc["d_sem"]), seed=int(fc["seed"]), steps=int(fc["ae_steps"]))
+    log(f"semantic features: {provider.description}; auto-encoder {provider.dim} -> {ae.d_sem} trained on "
+        f"{len(idx)} frames (held-out relative error {err:.3f})")
+    return provider, ae, ae.d_sem
+
+
+def feature_pictures(feats: list[np.ndarray], n_sample: int = 20000, seed: int = 0) -> list[np.ndarray]:
+    """(H, W, d) feature maps -> (H, W, 3) uint8 pictures: one PCA (3 components, fitted on a
+    sample of all maps) so that colours are comparable across keyframes; 1-99 % range."""
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([f.reshape(-1, f.shape[-1]) for f in feats])
+    x = x[np.isfinite(x).all(1)]
+    sample = x[rng.choice(len(x), min(n_sample, len(x)), replace=False)] if len(x) else np.zeros((1, feats[0].shape[-1]))
+    mean = sample.mean(0)
+    _, _, vt = np.linalg.svd(sample - mean, full_matrices=False)
+    comp = vt[:3].T
+    proj = (sample - mean) @ comp
+    lo, hi = np.percentile(proj, 1, axis=0), np.percentile(proj, 99, axis=0)
+    out = []
+    for f in feats:
+        p = (np.nan_to_num(f.reshape(-1, f.shape[-1])) - mean) @ comp
+        p = np.clip((p - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+        if p.shape[1] < 3:
+            p = np.pad(p, ((0, 0), (0, 3 - p.shape[1])))
+        out.append((p.reshape(f.shape[0], f.shape[1], 3) * 255).astype(np.uint8))
+    return out
 
 
 def _invert(T):
@@ -271,7 +353,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     validate_config(cfg)
     cv2.setRNGSeed(RANSAC_SEED)  # OpenCV's RANSAC (PnP, F) draws from its global generator
     timings = {"init": 0.0, "flow": 0.0, "step_track": 0.0, "step_map": 0.0, "ba": 0.0, "refine": 0.0}
-    frame_ms: dict[str, list] = {"flow": [], "track": [], "keyframe": []}
+    frame_ms: dict[str, list] = {"flow": [], "mask": [], "features": [], "track": [], "keyframe": []}
     n = len(seq)
     if n < 2:
         raise InputError(f"{seq.path}: {n} frame(s); SLAM needs at least 2")
@@ -285,8 +367,11 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     cache = FrameCache(seq, log)
     w, h = seq.size
     camera, focal_source = _estimate_camera(seq, cfg, cache, log)
-    params, rparams = step_params(cfg)
+    params, rparams = step_params(cfg, semantic=bool(cfg["features"]["enabled"]))
     K = np.asarray(camera.K, np.float64)
+    mcfg = mask_config(cfg)
+    masker = MotionMasker(K, (w, h), mcfg)
+    mask_log: list[dict] = []
     dis = flowmod.make_dis(cfg["flow"]["preset"])
     px = w / REFERENCE_WIDTH
 
@@ -295,7 +380,6 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     first = next((i for i in range(n) if cache.rgb(i) is not None), None)
     if first is None or (readable is not None and len(readable) < 2):
         raise InputError(f"{seq.path}: fewer than 2 readable frames")
-    static_all = np.ones((h, w), np.float32)
     if mode == "monocular":
         window = [cache.rgb(i) for i in range(first, min(n, first + cfg["init"]["max_gap"] + 1))]
         idx = [i for i, im in zip(range(first, n), window) if im is not None]
@@ -322,7 +406,21 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         depth_scale = float(np.median(kf_depth[kf_depth > 0]))
     timings["init"] = time.perf_counter() - t_start
 
-    state = init_state(camera, n, int(cfg["keyframes"]["ring_size"]), feature_dim=1,
+    # semantic features: a provider (files / DINOv2 / plain) and the auto-encoder to d_sem,
+    # trained on the first frames and frozen; only keyframes need features (the mapping target)
+    t0 = time.perf_counter()
+    provider, ae, feature_dim = _semantic_model(seq, cfg, cache, first, log)
+    timings["features"] = time.perf_counter() - t0
+
+    def semantic_target(i, rgb):
+        if provider is None:
+            return None
+        t1 = time.perf_counter()
+        z = np.asarray(encode_map(ae, jnp.asarray(provider(rgb, i, seq.stems[i])), (w, h)))
+        frame_ms["features"].append(1000 * (time.perf_counter() - t1))
+        return z
+
+    state = init_state(camera, n, int(cfg["keyframes"]["ring_size"]), feature_dim=feature_dim,
                        capacity=capacity_for(max_spawn(camera, params)), depth_scale=depth_scale)
     stepper = Stepper(params, camera)
     c2w = np.tile(np.eye(4), (n, 1, 1))
@@ -337,24 +435,69 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     poor_since = None  # first frame of a run of frames with an alarming tracking loss
     extra_views: dict[int, list] = {}  # keyframe -> [(frame, grid obs, usable)] for the bundle adjustment
 
-    def add_keyframe(i, w2c_guess, depth, weight, track, iters):
+    def add_keyframe(i, w2c_guess, depth, weight, track, iters, static):
         nonlocal state, affine
         rgb = cache.rgb(i)
         conf = frontend.confidence_from_weight(weight) if mode == "monocular" else (depth > 0).astype(np.float32)
-        inp = _inputs(rgb, depth, conf, static_all, camera, params.tracking, w2c_guess, affine, track=track,
+        conf = conf * static  # a mover's pseudo-depth is meaningless
+        inp = _inputs(rgb, depth, conf, static, camera, params.tracking, w2c_guess, affine, track=track,
                       keyframe=True, map_iters=iters, frame_id=i, timestamp=float(seq.timestamps[i]),
-                      track_depth=mode != "monocular")
+                      track_depth=mode != "monocular", features=semantic_target(i, rgb), feature_dim=feature_dim)
         t0 = time.perf_counter()
         state, out = stepper(state, inp, True)
         jax.block_until_ready(out.w2c)
         timings["step_map"] += time.perf_counter() - t0
         frame_ms["keyframe"].append(1000 * (time.perf_counter() - t0))
         keyframes.append(i)
-        kf_store.append((np.asarray(inp.rgb), depth, conf, static_all))
+        kf_store.append([np.asarray(inp.rgb), depth, conf, static])
+        masker.add_keyframe(i, rgb, depth * static, np.asarray(out.w2c, np.float64))
         affine = np.asarray(out.affine, np.float64)
         return out
 
-    out = add_keyframe(first, np.eye(4), kf_depth, kf_weight, track=False, iters=int(cfg["mapping"]["init_iters"]))
+    def motion_mask(t, rgb, w2c_guess):
+        """M_t, with the static map's depth at the guessed pose for the rigid-flow test."""
+        t0 = time.perf_counter()
+        d_map = None
+        if mcfg.enabled and mcfg.rigid and int(jnp.sum(state.pool.active)) > 0:
+            d_map = np.asarray(_map_depth(state.pool, jnp.asarray(w2c_guess, jnp.float32), camera,
+                                          stepper.params.capacity))
+        res = masker(t, rgb, w2c_guess, d_map)
+        res.stats["ms"] = 1000 * (time.perf_counter() - t0)
+        frame_ms["mask"].append(res.stats["ms"])
+        mask_log.append(dict(frame=t, **res.stats))
+        if res.changed:
+            apply_backfill(res.changed)
+        return res.mask
+
+    def apply_backfill(changed):
+        """Earlier masks grew (a mover that was there before): keyframes among them drop the
+        Gaussians they seeded inside the new mask, and their stored masks follow."""
+        nonlocal state
+        pool = state.pool
+        removed = 0
+        for f, m in changed.items():
+            if f in kf_slot:
+                k = kf_slot[f]
+                kf_store[k][3] = (~m).astype(np.float32)
+                sel = anchored_in_mask(pool.gaussians.means, pool.anchor, jnp.int32(f),
+                                       jnp.asarray(_invert(c2w[f]), jnp.float32), jnp.asarray(K, jnp.float32),
+                                       jnp.asarray(m))
+                removed += int(jnp.sum(sel & pool.active))
+                pool = pool.with_active(pool.active & ~sel)
+        ring = state.keyframes
+        for s_, fid in enumerate(np.asarray(ring.frame_ids)):
+            if int(fid) in changed:
+                ring = eqx.tree_at(lambda r: r.masks, ring, ring.masks.at[s_].set(jnp.asarray(changed[int(fid)])))
+        state = eqx.tree_at(lambda s: (s.pool, s.keyframes), state, (pool, ring))
+        if removed:
+            log(f"backfill: masks of {len(changed)} earlier frames grew; {removed} Gaussians seeded on the mover removed")
+
+    kf_slot: dict[int, int] = {}
+    static0 = (~motion_mask(first, cache.rgb(first), np.eye(4))).astype(np.float32)
+    kf_slot[first] = 0
+    out = add_keyframe(first, np.eye(4), kf_depth, kf_weight, track=False, iters=int(cfg["mapping"]["init_iters"]),
+                       static=static0)
+    kf_weight = kf_weight * static0
     c2w[first], ok[first], ref_of[first] = np.eye(4), True, first
     kf, kf_pose = first, np.eye(4)  # reference keyframe and its c2w
     log(f"frame {first}: first keyframe, {int(out.n_active)} Gaussians")
@@ -380,6 +523,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             log(f"warning: frame {t}: PnP against keyframe {kf} failed ({guess.inliers} inliers); "
                 "tracking from constant velocity and making it a keyframe")
         w2c_guess = guess.T_rt @ _invert(kf_pose)
+        static_t = (~motion_mask(t, rgb, w2c_guess)).astype(np.float32)
         med = frontend.median_flow(fl)
         is_kf = (med > cfg["keyframes"]["flow_px"] * px or t - kf >= cfg["keyframes"]["max_gap"] or not guess.ok
                  or t == n - 1)
@@ -394,18 +538,24 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 else:
                     weight_t = np.where(depth_t > 0, frontend.DEPTH_CARRY_CAP, 0.0).astype(np.float32)
         if is_kf:
-            out = add_keyframe(t, w2c_guess, depth_t, weight_t, track=True, iters=int(cfg["mapping"]["iters"]))
+            kf_slot[t] = len(keyframes)
+            out = add_keyframe(t, w2c_guess, depth_t, weight_t, track=True, iters=int(cfg["mapping"]["iters"]),
+                               static=static_t)
+            weight_t = weight_t * static_t  # PnP of the next frames ignores the mover
         else:
             if cfg["ba"]["enabled"] and (mode == "monocular" or cfg["ba"]["with_depth_prior"]):
-                extra_views.setdefault(kf, []).append((t, *twoview.grid_observations(fl)))
+                g_obs, g_use = twoview.grid_observations(fl)
+                g_use = g_use & ~twoview.point_in_mask(static_t < 0.5, g_obs)  # not on a mover in t
+                extra_views.setdefault(kf, []).append((t, g_obs, g_use))
             d_track = _prior_depth(seq, t, mode_cfg, (w, h)) if mode != "monocular" else None
             dz = np.zeros((h, w), np.float32) if d_track is None else d_track
             # the photometric refinement of a non-keyframe only feeds the bundle adjustment's start
             # (which re-estimates it); by default it runs on keyframes and when PnP failed
             track = bool(cfg["tracking"]["every_frame"]) or not guess.ok
-            inp = _inputs(rgb, dz, (dz > 0).astype(np.float32), static_all, camera, params.tracking, w2c_guess,
+            inp = _inputs(rgb, dz, (dz > 0).astype(np.float32), static_t, camera, params.tracking, w2c_guess,
                           affine, track=track, keyframe=False, map_iters=0, frame_id=t,
-                          timestamp=float(seq.timestamps[t]), track_depth=d_track is not None)
+                          timestamp=float(seq.timestamps[t]), track_depth=d_track is not None,
+                          feature_dim=feature_dim)
             t1 = time.perf_counter()
             state, out = stepper(state, inp, False)
             jax.block_until_ready(out.w2c)
@@ -461,7 +611,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         fix_focal = focal_source == "calibration" or not cfg["ba"]["focal"]
         try:
             # 1) the keyframes (wide baselines) on their flow tracks
-            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"])
+            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"],
+                                           masks=[k[3] < 0.5 for k in kf_store])
             w2c_kf, K_ba, rms, n_obs, structure = twoview.bundle_adjust_poses(
                 stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal,
                 return_structure=True)
@@ -525,13 +676,18 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     cap = capacity_for(max(int(required_capacity(pool.renderable(T, cam_final), T, cam_final))
                            for T in (jnp.asarray(_invert(c), jnp.float32) for c in kf_c2w)))
     rend = jax.jit(lambda T: render_with_capacity(pool.renderable(T, cam_final), T, cam_final, capacity=cap))
-    kf_depths = []
+    kf_depths, kf_feats = [], []
     for c in kf_c2w:
         o = rend(jnp.asarray(_invert(c), jnp.float32))
         a = np.asarray(o.alpha)
         kf_depths.append(np.where(a > 0.5, np.asarray(o.depth) / np.maximum(a, 1e-6), 0.0))
+        if provider is not None:
+            kf_feats.append(np.asarray(o.features, np.float32) / np.maximum(a, 1e-6)[..., None])
+    semantics = feature_pictures(kf_feats) if kf_feats else []
     timings["total"] = time.perf_counter() - t_start
     traj = Trajectory(seq.timestamps[ok], c2w[ok])
     return RunResult(sequence=seq, camera=cam_final, trajectory=traj, frame_ok=ok, keyframes=keyframes, pool=pool,
                      kf_depths=np.stack(kf_depths), kf_c2w=kf_c2w, mode=mode, focal_source=focal_source,
-                     timings=timings, capacity=stepper.params.capacity, failures=failures, frame_ms=frame_ms)
+                     timings=timings, capacity=stepper.params.capacity, failures=failures, frame_ms=frame_ms,
+                     masks=dict(masker.masks), mask_log=mask_log, semantics=semantics,
+                     feature_provider=provider.name if provider is not None else "off")

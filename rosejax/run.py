@@ -106,6 +106,11 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
             img = np.zeros((nh, nw), np.uint8) if m is None else cv2.resize(
                 m.astype(np.uint8) * 255, (nw, nh), interpolation=cv2.INTER_NEAREST)
             cv2.imwrite(str(tmp / "masks" / f"{stem}.png"), img)
+        if result.semantics:
+            (tmp / "semantics").mkdir()
+            for k, pic in zip(result.keyframes, result.semantics):
+                big = cv2.resize(pic, (nw, nh), interpolation=cv2.INTER_NEAREST)
+                cv2.imwrite(str(tmp / "semantics" / f"{seq.stems[k]}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
         if cfg["mesh"]["enabled"]:
             valid = result.kf_depths > 0
             med = float(np.median(result.kf_depths[valid])) if valid.any() else 1.0
@@ -139,9 +144,27 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
             metrics["ate_sim3_cm"] = round(float(np.sqrt(np.mean(r.errors_m**2)) * 100), 3)
             metrics["ate_pairs"] = int(len(r.errors_m))
             metrics["ate_scale"] = round(r.scale, 5)
+        metrics["feature_provider"] = result.feature_provider
+        dyn = [result.masks[i].mean() for i in range(n) if i in result.masks]
+        metrics["mask_mean_dynamic"] = round(float(np.mean(dyn)), 4) if dyn else 0.0
+        if result.frame_ms.get("mask"):
+            metrics["mask_ms_median"] = round(float(np.median(result.frame_ms["mask"])), 1)
+        if seq.has_gt_masks:
+            from rosejax.eval.masks import sequence_mask_metrics
+
+            pairs = [(result.masks[i], seq.load_mask(i)) for i in range(n) if i in result.masks]
+            pairs = [(p, g) for p, g in pairs if g is not None]
+            if pairs:
+                mm = sequence_mask_metrics([p for p, _ in pairs], [g for _, g in pairs])
+                metrics.update({f"mask_{k}": round(mm[k], 4) for k in ("mean_iou", "mean_precision", "mean_recall")})
         metrics.update(extra or {})
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        (tmp / "log.txt").write_text("\n".join(log_lines) + "\n")
+        mask_lines = ["", "# motion masks per frame: frame dynamic_fraction evidence track long_term_keyframe refs "
+                      "backfilled ms"]
+        mask_lines += [f"mask {d['frame']} {d['dynamic']:.4f} {d.get('evidence', 0):.4f} {d.get('track', 0):.4f} "
+                       f"{d.get('long_term', -1)} {d.get('refs', 0)} {d.get('backfilled', 0)} {d['ms']:.1f}"
+                       for d in result.mask_log]
+        (tmp / "log.txt").write_text("\n".join(log_lines + mask_lines) + "\n")
     return metrics
 
 

@@ -5,20 +5,41 @@ refine the map.
 
 ``state`` is a :class:`rosejax.state.SlamState` (immutable pytree of fixed shapes), ``inputs`` a
 :class:`StepInputs` of arrays, ``params`` a hashable :class:`StepParams` (static: it fixes
-iteration counts and buffer sizes). The signature fits ``jax.lax.scan`` over stacked inputs
-(``functools.partial(slam_step, params=params)``). Everything data-dependent that has no JAX
-equivalent — optical flow, RANSAC PnP, the keyframe decision, the keyframe pseudo-depth,
-growing the Gaussian capacity — is host-side (``rosejax.frontend``, ``rosejax.pipeline``) and
-enters as arrays.
+iteration counts, buffer sizes and which loss terms exist). The signature fits ``jax.lax.scan``
+over stacked inputs (``functools.partial(slam_step, params=params)``). Everything data-dependent
+that has no JAX equivalent — optical flow, RANSAC PnP, the keyframe decision, the keyframe
+pseudo-depth, the semantic encoder, growing the Gaussian capacity — is host-side
+(``rosejax.frontend``, ``rosejax.pipeline``) and enters as arrays.
 
 Inside the step:
   1. tracking (paper Eq. 14): Adam on the pose twist and an affine exposure, coarse to fine
-     over the pyramid of ``inputs.levels``, from ``inputs.w2c_guess``, Gaussians frozen;
-  2. keyframes only (``lax.cond``): push into the ring, spawn Gaussians on a pixel grid where
-     the map is transparent or the pseudo-depth is well in front of it (off the motion mask),
-     ``map_iters`` Adam iterations on every Gaussian field over the newest keyframe and random
-     ring keyframes (colour L1 + confidence-weighted depth L1, off the motion mask), and prune
-     transparent and oversized Gaussians.
+     over the pyramid of ``inputs.levels``, from ``inputs.w2c_guess``, Gaussians frozen (L_sem
+     joins when ``tracking.w_sem > 0`` and the levels carry features);
+  2. keyframes only (``lax.cond``): push into the ring (with the frame's semantic target
+     ``inputs.features``); render the map at the keyframe once, and from that render
+       - spawn Gaussians on a pixel grid where the map is transparent or the pseudo-depth is
+         well in front of it (off the motion mask), each with the colour and the semantic
+         feature of its seed pixel,
+       - (``occlusion_aware``) move the keyframe's motion-mask pixels, at the depth of the
+         background the map shows behind them, into every other ring keyframe
+         (:mod:`rosejax.keyframes`) and OR the landing pixels that are static there into the
+         ring's occlusion buffer (``out.n_occluded`` counts the new ones);
+     then ``map_iters`` Adam iterations on every Gaussian field, each on one ring keyframe k:
+     the newest with probability newest_fraction, else a filled slot drawn in proportion to
+     1 + occ_gain x its occluded-area fraction (uniform when occlusion_aware is off). The loss
+     (paper Eq. 13, all off k's motion mask) is
+       colour L1 + w_depth x confidence-weighted depth L1
+       + w_sem x L_sem (feature L1 against k's target, Eq. 11)
+       + w_occ x L_occ (colour + depth L1 on k's occlusion buffer, Eq. 8)
+       + w_sc x L_sc (Eq. 9: k's rendered features warped with its rendered depth into the
+         previous ring keyframe j, against j's rendered features, on both silhouettes and off
+         both motion masks; j is rendered at 1/sc_factor resolution, every sc_every-th
+         iteration, and only while some Gaussian carries a non-zero feature);
+     finally prune transparent and oversized Gaussians and floaters.
+A term whose weight is 0 is not built at all (Python-level branch on the static params): with no
+semantic provider the host sets ``w_sem = w_sc = 0`` (the features are all zero then, L_sem and
+L_sc are exactly 0, and w_sc > 0 would still compile the second render into the step); with all
+pixels static the occlusion buffer stays empty and the step behaves as without it.
 A too-small intersection buffer (``params.capacity``) makes ``out.overflow`` true; the state
 returned is then unusable and the host re-runs the step from the old state with a larger one.
 """
@@ -36,10 +57,23 @@ import optax
 from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.geometry.warp import backproject
-from rosejax.losses import weighted_l1
+from rosejax.keyframes import (
+    background_depth,
+    occlusion_transfer,
+    previous_slot,
+    slot_weights,
+)
+from rosejax.losses import occlusion_loss, semantic_consistency_loss, weighted_l1
 from rosejax.mapping import SEED_OPACITY_LOGIT, SEED_SIZE_FACTOR
 from rosejax.render import render_with_capacity
-from rosejax.state import GaussianPool, SlamState, _insert, push_keyframe, renderable
+from rosejax.state import (
+    GaussianPool,
+    KeyframeRing,
+    SlamState,
+    _insert,
+    push_keyframe,
+    renderable,
+)
 from rosejax.tracking import Targets, TrackingConfig, track_level
 from rosejax.types import Camera, Gaussians
 
@@ -73,6 +107,24 @@ class StepParams:
     #: a Gaussian in front of this fraction of a confident keyframe pseudo-depth is a floater
     floater_ratio: float = 0.5
     floater_min_confidence: float = 0.5
+    #: L_sem (Eq. 11): feature L1 of the mapped keyframe against its semantic target
+    w_sem: float = 0.1
+    #: L_sc (Eq. 9): semantic consistency with the previous ring keyframe (0: no second render)
+    w_sc: float = 0.05
+    #: L_sc renders the previous keyframe at 1/sc_factor resolution ...
+    sc_factor: int = 2
+    #: ... on every sc_every-th mapping iteration; False: L_sc's gradient reaches the Gaussians
+    #: through the mapped keyframe's render only (j's render is a constant: no second backward)
+    sc_every: int = 1
+    sc_prev_grad: bool = True
+    #: occlusion buffer, occlusion-weighted keyframe sampling and L_occ (off: uniform, no L_occ)
+    occlusion_aware: bool = True
+    #: L_occ (Eq. 8): colour + depth L1 on the mapped keyframe's occlusion buffer
+    w_occ: float = 0.5
+    #: a ring slot is drawn in proportion to 1 + occ_gain x (its occluded-area fraction)
+    occ_gain: float = 10.0
+    #: the map's rendered depth stands for the background behind a mover where alpha >= this
+    occ_min_alpha: float = 0.5
 
     def learning_rates(self) -> dict[str, float]:
         return {f.name: getattr(self, f"lr_{f.name}") for f in dataclasses.fields(Gaussians)}
@@ -97,6 +149,7 @@ class StepInputs(eqx.Module):
     frame_id: Int[Array, ""]
     timestamp: Float[Array, ""]
     key: Array  # PRNG key of this step's keyframe sampling
+    features: Float[Array, "H W d"]  # low-dim semantic target (d = the Gaussians' feature_dim; zeros: none)
 
 
 class StepOutputs(eqx.Module):
@@ -109,6 +162,8 @@ class StepOutputs(eqx.Module):
     n_spawned: Int[Array, ""]
     n_pruned: Int[Array, ""]
     overflow: Bool[Array, ""]
+    #: pixels newly recorded in the ring's occlusion buffer at this keyframe
+    n_occluded: Int[Array, ""]
 
 
 def _track(state: SlamState, inputs: StepInputs, params: StepParams):
@@ -132,8 +187,9 @@ def seed_grid(height: int, width: int, stride: int) -> tuple[np.ndarray, np.ndar
 
 
 def spawn_candidates(camera: Camera, w2c, rgb, depth, confidence, static, alpha, rdepth,
-                     params: StepParams) -> tuple[Gaussians, Bool[Array, " G"]]:
-    """A candidate Gaussian per grid pixel and whether it is spawned (densification rule)."""
+                     params: StepParams, features=None) -> tuple[Gaussians, Bool[Array, " G"]]:
+    """A candidate Gaussian per grid pixel and whether it is spawned (densification rule); it
+    takes the colour and the semantic feature (``features`` (H, W, d); None: d = 0) of its pixel."""
     v, u = seed_grid(camera.height, camera.width, params.seed_stride)
     d, a = depth[v, u], alpha[v, u]
     r = rdepth[v, u] / jnp.maximum(a, 1e-6)
@@ -152,29 +208,77 @@ def spawn_candidates(camera: Camera, w2c, rgb, depth, confidence, static, alpha,
         quats=jnp.tile(jnp.array([[1.0, 0.0, 0.0, 0.0]]), (n, 1)),
         opacity_logits=jnp.full((n,), SEED_OPACITY_LOGIT),
         colors=rgb[v, u],
-        features=jnp.zeros((n, 0), jnp.float32),
+        features=jnp.zeros((n, 0), jnp.float32) if features is None else features[v, u],
     )
     return g, valid
 
 
-def spawn(pool: GaussianPool, camera: Camera, w2c, rgb, depth, confidence, static, params: StepParams, anchor=-1):
-    """Add the densification Gaussians of one keyframe (pure). Returns (pool, n_spawned, overflow)."""
-    out = render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=params.capacity)
-    cand, valid = spawn_candidates(camera, w2c, rgb, depth, confidence, static, out.alpha, out.depth, params)
+def spawn(pool: GaussianPool, camera: Camera, w2c, rgb, depth, confidence, static, params: StepParams, anchor=-1,
+          features=None, render=None):
+    """Add the densification Gaussians of one keyframe (pure). ``features`` (H, W, d): the
+    semantic target (None: zeros); ``render``: the pool's render at ``w2c`` when the caller has
+    it. Returns (pool, n_spawned, overflow)."""
+    out = render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=params.capacity) \
+        if render is None else render
     d_feat = pool.gaussians.features.shape[1]
-    cand = eqx.tree_at(lambda x: x.features, cand, jnp.zeros((valid.shape[0], d_feat), jnp.float32))
+    if features is None:
+        features = jnp.zeros((camera.height, camera.width, d_feat), jnp.float32)
+    cand, valid = spawn_candidates(camera, w2c, rgb, depth, confidence, static, out.alpha, out.depth, params,
+                                   features)
     order = jnp.argsort(~valid, stable=True)  # spawned candidates first (insertion takes a prefix)
     cand = jax.tree_util.tree_map(lambda x: x[order], cand)
     n_new = jnp.sum(valid).astype(jnp.int32)
     return _insert(pool, cand, n_new, anchor), n_new, out.overflow
 
 
-def _mapping_loss(gaussians: Gaussians, active, camera: Camera, w2c, rgb, depth, confidence, static,
-                  capacity: int, w_depth: float):
-    out = render_with_capacity(renderable(gaussians, active, w2c, camera), w2c, camera, capacity=capacity)
-    l_color = weighted_l1(out.color, rgb, static)
-    l_depth = weighted_l1(out.depth, depth, static * confidence * (depth > 0))
-    return l_color + w_depth * l_depth, out.overflow
+class _View(eqx.Module):
+    """One ring slot, as the mapping loss reads it."""
+
+    w2c: Float[Array, "4 4"]
+    rgb: Float[Array, "H W 3"]
+    depth: Float[Array, "H W"]
+    confidence: Float[Array, "H W"]
+    static: Float[Array, "H W"]
+    features: Float[Array, "H W d"]
+    occluded: Float[Array, "H W"]
+
+
+def _view(ring: KeyframeRing, k) -> _View:
+    return _View(ring.w2c[k], ring.images[k], ring.depths[k], ring.confidences[k],
+                 (~ring.masks[k]).astype(jnp.float32), ring.features[k], ring.occluded[k].astype(jnp.float32))
+
+
+def _mapping_loss(gaussians: Gaussians, active, camera: Camera, view: _View, prev_w2c, prev_static, do_sc,
+                  params: StepParams):
+    """Paper Eq. 13 on one ring keyframe (see the module doc). ``prev_*``: the previous ring
+    keyframe j of L_sc, used when ``do_sc``. Returns (loss, overflow)."""
+    out = render_with_capacity(renderable(gaussians, active, view.w2c, camera), view.w2c, camera,
+                               capacity=params.capacity)
+    static = view.static
+    loss = weighted_l1(out.color, view.rgb, static)
+    loss = loss + params.w_depth * weighted_l1(out.depth, view.depth, static * view.confidence * (view.depth > 0))
+    if params.w_sem > 0:
+        loss = loss + params.w_sem * weighted_l1(out.features, view.features, static)
+    if params.occlusion_aware and params.w_occ > 0:
+        loss = loss + params.w_occ * occlusion_loss(out.color, out.depth, view.rgb, view.depth, view.confidence,
+                                                    view.occluded, static, params.w_depth)
+    overflow = out.overflow
+    if params.w_sc > 0:
+        f = params.sc_factor
+        cam_j = camera if f == 1 else camera.scaled(max(1, camera.width // f), max(1, camera.height // f))
+
+        def l_sc():
+            g_j = gaussians if params.sc_prev_grad else jax.lax.stop_gradient(gaussians)
+            out_j = render_with_capacity(renderable(g_j, active, prev_w2c, cam_j), prev_w2c, cam_j,
+                                         capacity=params.level_capacity(f))
+            T_jt = prev_w2c @ jnp.linalg.inv(view.w2c)
+            sc = semantic_consistency_loss(out.features, out.depth, out.alpha, static, camera.K, out_j.features,
+                                           out_j.alpha, prev_static, camera.K, T_jt, tau_sil=params.tracking.tau_sil)
+            return sc, out_j.overflow
+
+        sc, ovf_j = jax.lax.cond(do_sc, l_sc, lambda: (jnp.float32(0.0), jnp.bool_(False)))
+        loss, overflow = loss + params.w_sc * sc, overflow | ovf_j
+    return loss, overflow
 
 
 def _optimizer(params: StepParams) -> optax.GradientTransformation:
@@ -182,28 +286,45 @@ def _optimizer(params: StepParams) -> optax.GradientTransformation:
     return optax.multi_transform({k: optax.adam(lr) for k, lr in params.learning_rates().items()}, labels)
 
 
-def map_iterations(pool: GaussianPool, ring, camera: Camera, n_iters, key, params: StepParams):
+def map_iterations(pool: GaussianPool, ring: KeyframeRing, camera: Camera, n_iters, key, params: StepParams):
     """``n_iters`` Adam steps over ring keyframes: the newest with probability newest_fraction,
-    else a uniformly drawn filled slot. Returns (pool, last loss, overflow)."""
+    else a filled slot drawn by :func:`rosejax.keyframes.slot_weights` (occ_gain 0 or
+    occlusion_aware off: uniform). Returns (pool, last loss, overflow)."""
     opt = _optimizer(params)
-    filled = ring.frame_ids >= 0
     newest = (ring.head - 1) % ring.size
+    gain = params.occ_gain if params.occlusion_aware else 0.0
+    p_other = slot_weights(ring.frame_ids, ring.occluded_area, camera.width * camera.height, gain)
     grad_fn = jax.value_and_grad(_mapping_loss, has_aux=True)
 
     def body(i, carry):
         g, opt_state, _, overflow = carry
         k1, k2 = jax.random.split(jax.random.fold_in(key, i))
-        other = jax.random.choice(k1, ring.size, p=filled / jnp.sum(filled))
+        other = jax.random.choice(k1, ring.size, p=p_other)
         slot = jnp.where(jax.random.uniform(k2) < params.newest_fraction, newest, other)
-        (loss, ovf), grads = grad_fn(g, pool.active, camera, ring.w2c[slot], ring.images[slot], ring.depths[slot],
-                                     ring.confidences[slot], (~ring.masks[slot]).astype(jnp.float32),
-                                     params.capacity, params.w_depth)
+        prev, has_prev = previous_slot(ring.frame_ids, slot)
+        # L_sc is exactly 0 while every feature is 0: skip the second render then
+        do_sc = has_prev & (i % params.sc_every == 0) & jnp.any(g.features != 0) if params.w_sc > 0 else False
+        (loss, ovf), grads = grad_fn(g, pool.active, camera, _view(ring, slot), ring.w2c[prev],
+                                     (~ring.masks[prev]).astype(jnp.float32), do_sc, params)
         updates, opt_state = opt.update(grads, opt_state, g)
         return optax.apply_updates(g, updates), opt_state, loss, overflow | ovf
 
     g0 = pool.gaussians
     g, _, loss, overflow = jax.lax.fori_loop(0, n_iters, body, (g0, opt.init(g0), jnp.float32(jnp.nan), jnp.bool_(False)))
     return pool.with_gaussians(g), loss, overflow
+
+
+def update_occlusion(ring: KeyframeRing, camera: Camera, slot_t, mask_t, w2c_t, render_depth, render_alpha,
+                     pseudo_depth, params: StepParams) -> tuple[KeyframeRing, Int[Array, ""]]:
+    """OR into the ring's occlusion buffer the pixels of every other filled slot that show what
+    keyframe t (in ``slot_t``) hides behind its motion mask ``mask_t`` (see
+    :mod:`rosejax.keyframes`). Returns (ring, number of newly marked pixels)."""
+    bg = background_depth(render_depth, render_alpha, pseudo_depth, (~mask_t).astype(jnp.float32),
+                          params.occ_min_alpha)
+    targets = (ring.frame_ids >= 0) & (jnp.arange(ring.size) != slot_t)
+    hit = occlusion_transfer(mask_t, bg, w2c_t, ring.w2c, ring.masks, targets, camera.K)
+    n_new = jnp.sum(hit & ~ring.occluded).astype(jnp.int32)
+    return ring.with_occluded(ring.occluded | hit), n_new
 
 
 def floaters(pool: GaussianPool, camera: Camera, w2c, depth, confidence, params: StepParams) -> Bool[Array, " M"]:
@@ -234,14 +355,22 @@ def prune_rule(pool: GaussianPool, ring, params: StepParams) -> Bool[Array, " M"
 
 
 def _keyframe_update(state: SlamState, inputs: StepInputs, w2c, params: StepParams):
-    ring = push_keyframe(state.keyframes, inputs.rgb, inputs.depth, inputs.confidence, inputs.static < 0.5, w2c,
-                         inputs.timestamp, inputs.frame_id)
+    mask = inputs.static < 0.5
+    slot_t = state.keyframes.head
+    ring = push_keyframe(state.keyframes, inputs.rgb, inputs.depth, inputs.confidence, mask, w2c,
+                         inputs.timestamp, inputs.frame_id, inputs.features)
+    out = render_with_capacity(state.pool.renderable(w2c, state.camera), w2c, state.camera, capacity=params.capacity)
     pool, n_new, ovf1 = spawn(state.pool, state.camera, w2c, inputs.rgb, inputs.depth, inputs.confidence,
-                              inputs.static, params, inputs.frame_id)
+                              inputs.static, params, inputs.frame_id, features=inputs.features, render=out)
+    n_occ = jnp.int32(0)
+    if params.occlusion_aware:  # (skipped at run time for a keyframe without a mover)
+        ring, n_occ = jax.lax.cond(
+            jnp.any(mask), lambda: update_occlusion(ring, state.camera, slot_t, mask, w2c, out.depth, out.alpha,
+                                                    inputs.depth, params), lambda: (ring, jnp.int32(0)))
     pool, loss, ovf2 = map_iterations(pool, ring, state.camera, inputs.map_iters, inputs.key, params)
     bad = prune_rule(pool, ring, params) | floaters(pool, state.camera, w2c, inputs.depth, inputs.confidence, params)
     pool = pool.with_active(pool.active & ~bad)
-    return pool, ring, loss, n_new, jnp.sum(bad).astype(jnp.int32), ovf1 | ovf2
+    return pool, ring, loss, n_new, jnp.sum(bad).astype(jnp.int32), ovf1 | ovf2, n_occ
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
@@ -253,9 +382,9 @@ def slam_step(state: SlamState, inputs: StepInputs, params: StepParams) -> tuple
         lambda: (inputs.w2c_guess, inputs.affine_guess, nan, jnp.int32(0), jnp.bool_(False)))
 
     def no_update():
-        return state.pool, state.keyframes, nan, jnp.int32(0), jnp.int32(0), jnp.bool_(False)
+        return state.pool, state.keyframes, nan, jnp.int32(0), jnp.int32(0), jnp.bool_(False), jnp.int32(0)
 
-    pool, ring, m_loss, n_new, n_pruned, m_ovf = jax.lax.cond(
+    pool, ring, m_loss, n_new, n_pruned, m_ovf, n_occ = jax.lax.cond(
         inputs.keyframe, lambda: _keyframe_update(state, inputs, w2c, params), no_update)
     fid = inputs.frame_id
     new_state = SlamState(pool=pool, camera=state.camera, w2c=state.w2c.at[fid].set(w2c),
@@ -263,7 +392,7 @@ def slam_step(state: SlamState, inputs: StepInputs, params: StepParams) -> tuple
                           n_frames=jnp.maximum(state.n_frames, fid + 1), depth_scale=state.depth_scale)
     out = StepOutputs(w2c=w2c, affine=affine, track_loss=t_loss, track_iters=t_iters, map_loss=m_loss,
                       n_active=jnp.sum(pool.active).astype(jnp.int32), n_spawned=n_new, n_pruned=n_pruned,
-                      overflow=t_ovf | m_ovf)
+                      overflow=t_ovf | m_ovf, n_occluded=n_occ)
     return new_state, out
 
 

@@ -119,7 +119,12 @@ def remove_gaussians(pool: GaussianPool, remove: Bool[Array, " M"]) -> GaussianP
 
 
 class KeyframeRing(eqx.Module):
-    """The last K keyframes. Slot ``head`` is written next; ``frame_ids`` is -1 for empty slots."""
+    """The last K keyframes. Slot ``head`` is written next; ``frame_ids`` is -1 for empty slots.
+
+    ``occluded`` is the occlusion buffer (paper Sec. "occlusion-aware keyframes"): pixels of slot
+    k, static in k, that a mover hides in a later keyframe (OR-accumulated by the step, reset
+    when the slot is overwritten); ``occluded_area`` counts them per slot.
+    """
 
     images: Float[Array, "K H W 3"]
     depths: Float[Array, "K H W"]  # pseudo-depth D~
@@ -129,13 +134,20 @@ class KeyframeRing(eqx.Module):
     timestamps: Float[Array, " K"]
     frame_ids: Int[Array, " K"]
     head: Int[Array, ""]
+    features: Float[Array, "K H W d"]  # low-dimensional semantic target (zeros: no provider)
+    occluded: Bool[Array, "K H W"]
+    occluded_area: Int[Array, " K"]  # sum of occluded over each slot
 
     @property
     def size(self) -> int:
         return self.frame_ids.shape[0]
 
+    def with_occluded(self, occluded: Bool[Array, "K H W"]) -> KeyframeRing:
+        return eqx.tree_at(lambda r: (r.occluded, r.occluded_area), self,
+                           (occluded, jnp.sum(occluded, axis=(1, 2)).astype(jnp.int32)))
 
-def empty_ring(size: int, width: int, height: int) -> KeyframeRing:
+
+def empty_ring(size: int, width: int, height: int, feature_dim: int = 1) -> KeyframeRing:
     return KeyframeRing(
         images=jnp.zeros((size, height, width, 3), jnp.float32),
         depths=jnp.zeros((size, height, width), jnp.float32),
@@ -145,13 +157,19 @@ def empty_ring(size: int, width: int, height: int) -> KeyframeRing:
         timestamps=jnp.zeros(size, jnp.float32),
         frame_ids=jnp.full(size, -1, jnp.int32),
         head=jnp.int32(0),
+        features=jnp.zeros((size, height, width, feature_dim), jnp.float32),
+        occluded=jnp.zeros((size, height, width), bool),
+        occluded_area=jnp.zeros(size, jnp.int32),
     )
 
 
 @jax.jit
-def push_keyframe(ring: KeyframeRing, image, depth, confidence, mask, w2c, timestamp, frame_id) -> KeyframeRing:
-    """Overwrite the oldest slot (pure; fits lax.scan)."""
+def push_keyframe(ring: KeyframeRing, image, depth, confidence, mask, w2c, timestamp, frame_id,
+                  features=None) -> KeyframeRing:
+    """Overwrite the oldest slot (pure; fits lax.scan). ``features`` (H, W, d) is the frame's
+    semantic target (None: zeros); the slot's occlusion buffer starts empty."""
     h = ring.head
+    features = jnp.zeros(ring.features.shape[1:], jnp.float32) if features is None else features
     return KeyframeRing(
         images=ring.images.at[h].set(image),
         depths=ring.depths.at[h].set(depth),
@@ -161,6 +179,9 @@ def push_keyframe(ring: KeyframeRing, image, depth, confidence, mask, w2c, times
         timestamps=ring.timestamps.at[h].set(timestamp),
         frame_ids=ring.frame_ids.at[h].set(frame_id),
         head=(h + 1) % ring.size,
+        features=ring.features.at[h].set(features),
+        occluded=ring.occluded.at[h].set(False),
+        occluded_area=ring.occluded_area.at[h].set(0),
     )
 
 
@@ -181,7 +202,7 @@ def init_state(camera: Camera, n_frames: int, ring_size: int, feature_dim: int, 
         camera=camera,
         w2c=jnp.tile(jnp.eye(4, dtype=jnp.float32), (n_frames, 1, 1)),
         affine=jnp.zeros((n_frames, 2), jnp.float32),
-        keyframes=empty_ring(ring_size, camera.width, camera.height),
+        keyframes=empty_ring(ring_size, camera.width, camera.height, feature_dim),
         n_frames=jnp.int32(0),
         depth_scale=jnp.float32(depth_scale),
     )

@@ -110,7 +110,8 @@ def track_level(gaussians: Gaussians, camera: Camera, targets: Targets, w2c0, af
 def _downsample(img: np.ndarray, f: int, size: tuple[int, int]) -> np.ndarray:
     if f == 1:
         return img
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    out = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    return out.reshape(out.shape[:2] + img.shape[2:])  # cv2 drops a trailing axis of size 1
 
 
 def pyramid_targets(rgb, static, depth, depth_conf, features, camera: Camera, factor: int):

@@ -1180,9 +1180,10 @@ def grid_index(pts: np.ndarray, width: int) -> np.ndarray:
 def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span: int, *,
                    extra_views: dict | None = None, views_per_star: int = 7,
                    preset: str = flowmod.DEFAULT_PRESET, max_points: int = STAR_POINTS,
-                   seed: int = epipolar.RNG_SEED) -> list[Star]:
+                   seed: int = epipolar.RNG_SEED, masks: Sequence[np.ndarray] | None = None) -> list[Star]:
     """Stars of a keyframe sequence: keyframe i as reference, the next ``span`` keyframes as
     views (direct flows, so tracks do not drift). images[i] is keyframe frame_ids[i].
+    masks[i] (H, W) bool, True = dynamic: observations on a mover in either view are unusable.
 
     extra_views: {keyframe frame id: [(frame, obs (N, 2), usable (N,))]} — the other frames,
     observed on the grid of :func:`grid_observations` by the flow from that keyframe. A star
@@ -1200,7 +1201,10 @@ def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span:
                 geo = pair_geometry(images[a], images[b], pair, preset=preset, dis=dis)
             except InputError:
                 continue
-            observations[pair] = (*pair_observations(geo), geo.fundamental.F)
+            pts, obs, usable = pair_observations(geo)
+            if masks is not None:
+                usable = usable & ~point_in_mask(masks[a], pts) & ~point_in_mask(masks[b], obs)
+            observations[pair] = (pts, obs, usable, geo.fundamental.F)
         if not observations:
             continue
         pts = next(iter(observations.values()))[0]
@@ -1213,6 +1217,16 @@ def keyframe_stars(images: Sequence[np.ndarray], frame_ids: Sequence[int], span:
                 obs[(frame_ids[a], int(frame))] = (pts, np.asarray(o, np.float64), np.asarray(usable), np.zeros((3, 3)))
             stars += build_stars(obs, max_points, seed + c)
     return stars
+
+
+def point_in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether (u, v) points fall on True pixels of an (H, W) mask (outside: False)."""
+    h, w = mask.shape
+    u, v = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros(len(pts), bool)
+    out[inside] = mask[v[inside], u[inside]]
+    return out
 
 
 def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: np.ndarray,

@@ -1,4 +1,5 @@
-"""Depth-based pixel warping between views (paper Eq. 5) and view overlap (used by Eq. 4).
+"""Depth-based pixel warping between views (paper Eq. 5), view overlap (used by Eq. 4) and
+bilinear sampling of an image at warped pixel coordinates (used by Eq. 9).
 
     p_i->j = pi(K_j (R_ji D(p_i) K_i^-1 p_i + t_ji))
 
@@ -101,6 +102,41 @@ def overlap_ratio(depth_i: Float[Array, "H W"], K_i: Float[Array, "3 3"], K_j: F
     warped = warp_depth(depth_i, K_i, K_j, T_ji, size_j)
     n = jnp.sum(has_depth)
     return jnp.where(n > 0, jnp.sum(warped.in_image) / jnp.maximum(n, 1), 0.0)
+
+
+def sample_bilinear(image: Float[Array, "H W *C"], uv: Float[Array, "*P 2"]) -> Float[Array, "*P *C"]:
+    """Bilinear interpolation of ``image`` at pixel coordinates (u, v) (pixel centres at integers),
+    edge pixels replicated outside the image (mask those points with :func:`inside_image`).
+    Differentiable in the image values and in ``uv`` (piecewise)."""
+    h, w = image.shape[:2]
+    u = jnp.clip(uv[..., 0], 0.0, w - 1.0)
+    v = jnp.clip(uv[..., 1], 0.0, h - 1.0)
+    u0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor(v), 0, max(h - 2, 0)).astype(jnp.int32)
+    u1, v1 = jnp.minimum(u0 + 1, w - 1), jnp.minimum(v0 + 1, h - 1)
+    fu, fv = u - u0, v - v0
+    extra = (None,) * (image.ndim - 2)
+    fu, fv = fu[(...,) + extra], fv[(...,) + extra]
+    top = image[v0, u0] * (1 - fu) + image[v0, u1] * fu
+    bottom = image[v1, u0] * (1 - fu) + image[v1, u1] * fu
+    return top * (1 - fv) + bottom * fv
+
+
+def sample_bilinear_reference(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Slow, obvious per-point numpy reference of :func:`sample_bilinear`."""
+    image = np.asarray(image, np.float64)
+    h, w = image.shape[:2]
+    pts = np.asarray(uv, np.float64).reshape(-1, 2)
+    out = []
+    for u, v in pts:
+        u, v = min(max(u, 0.0), w - 1.0), min(max(v, 0.0), h - 1.0)
+        acc = 0.0
+        for vi in range(h):
+            for ui in range(w):
+                wt = max(0.0, 1 - abs(u - ui)) * max(0.0, 1 - abs(v - vi))  # the tent kernel
+                acc = acc + wt * image[vi, ui]
+        out.append(acc)
+    return np.asarray(out).reshape(np.shape(uv)[:-1] + image.shape[2:])
 
 
 def warp_depth_reference(depth_i: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, T_ji: np.ndarray,

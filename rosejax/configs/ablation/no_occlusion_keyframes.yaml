@@ -1,0 +1,3 @@
+# ablation (c): no occlusion-aware keyframe selection and no L_occ
+mapping:
+  occlusion_aware: false

@@ -1,0 +1,631 @@
+"""Spatial-temporal motion masks (paper Eq. 4-7) and the long-term movable-object case.
+
+For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus mover tracks:
+
+* references: the long-term keyframe I* (Eq. 4: the keyframe maximising
+  ``λ·O(I_t, I_i) + (1-λ)·ΔT(i, t)``, O the overlap of Eq. 5 warping, ΔT the time gap
+  normalised over the candidates; ``long_term`` switches it off, ablation (a)) and the
+  ``window`` previous frames (the local window);
+* per reference: dense DIS flow I_t -> reference with a forward-backward check, a RANSAC
+  fundamental matrix on the flow, and every consistent pixel whose Sampson distance is
+  ``>= e_th`` (Eq. 6, :func:`sampson_evidence`). Extension (``rigid``): the Sampson distance is
+  blind to motion ALONG epipolar lines — a person walking parallel to a sideways-moving camera,
+  measured on teddy_walker_dev: walker Sampson 0.2-1 px, the same as the static floor — so the
+  flow is also compared with the rigid flow of the static map's depth at the tracked pose
+  (:func:`rigid_residual`), kept only where the colour disagrees with the rigid warp too
+  (:func:`rigid_photometric_residual`: DIS smears a mover's motion onto its static neighbours,
+  whose colour still agrees);
+* evidence: pixels flagged by at least ``min_votes`` references, on texture (flat walls and
+  floors get smooth, fb-consistent and wrong flow), minus background that I* saw as static
+  (``reveal``: a mover hid it in the recent frames, so it is revealed, not moving), minus
+  regions below ``min_region``;
+* ``M_seg`` (``segments='superpixel'``): SLIC segments in which ``seg_fraction`` of the
+  textured pixels carry evidence (:func:`segment_vote`); off by default (measured worse);
+* mover tracks: the previous mask's strength is carried along the flow t -> t-1 and fades by
+  ``track_decay`` per frame without evidence, except where the track has had evidence in
+  ``permanent_after`` frames: a confirmed mover stays masked (a chair put down is movable).
+
+The long-term case (an object that stood still, then moved): when a mover is confirmed, its
+mask component is carried BACK through the stored frame-to-frame flows (:meth:`backfill`), so
+the frames before the move mask it too; the host then removes the Gaussians that keyframes
+among them had seeded on it (:func:`anchored_in_mask`).
+
+Pure JAX (jitted) kernels: :func:`sampson_evidence`, :func:`rigid_tests`,
+:func:`long_term_scores`, :func:`segment_vote`, :func:`anchored_in_mask`; slow references
+(``*_reference``) beside them are compared in tests/test_masks.py. Host parts (OpenCV flow,
+RANSAC, superpixels, connected components): :class:`MotionMasker`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from rosejax.errors import InputError
+from rosejax.geometry import epipolar
+from rosejax.geometry import flow as flowmod
+from rosejax.geometry.warp import overlap_ratio, pixel_grid, transfer_pixels
+
+#: pixel quantities below are for a 320-pixel-wide image and scale with the working width
+REFERENCE_WIDTH: int = 320
+#: overlap is computed on depth maps subsampled by this factor (it is a ratio: coarse is enough)
+OVERLAP_SUBSAMPLE: int = 4
+#: correspondences handed to RANSAC per flow (speed; F has 7 degrees of freedom)
+F_MAX_POINTS: int = 500
+#: a flow correspondence enters the F fit only above this forward-backward confidence
+F_MIN_CONFIDENCE: float = 0.3
+#: a large rigid residual counts only where the flow's forward-backward error is below this
+#: fraction of it (a tracked mover has a consistent flow; occlusions and blur do not)
+RIGID_FB_RATIO: float = 0.3
+#: texture gate: structure-tensor block size and least eigenvalue (grey in [0, 1]); measured on
+#: teddy_walker_dev it keeps ~90 % of the walker's pixels and drops the flat floor and walls
+TEXTURE_BLOCK: int = 5
+TEXTURE_MIN_EIG: float = 2e-5
+#: a new mover region must be this many times min_region to be carried back
+BACKFILL_MIN_REGIONS: int = 4
+#: box filter (px) of the grey images of the photometric test
+PHOTO_BLUR: int = 5
+#: superpixels are computed at this fraction of the working size (SLIC is the costliest part)
+SEGMENT_SCALE: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskConfig:
+    """Settings of the motion mask (the ``masks`` section of the config)."""
+
+    enabled: bool = True
+    #: Eq. 6 against the long-term keyframe I* (ablation (a) switches it off)
+    long_term: bool = True
+    #: frames of the local window (0: no M_local)
+    window: int = 4
+    #: a pixel carries evidence when this many references (I* and the window) flag it: single
+    #: flows flag the halo that DIS smears around a mover
+    min_votes: int = 2
+    #: Sampson threshold e_th, as a distance in pixels (sqrt of the squared-pixel Sampson)
+    e_th_px: float = 1.5
+    #: λ of Eq. 4
+    overlap_weight: float = 0.5
+    #: keyframes that overlap less than this are no long-term candidates (their flow fails)
+    min_overlap: float = 0.6
+    #: candidates at most this many frames back (DIS fails on very wide baselines)
+    max_age: int = 60
+    #: superpixel segments ('superpixel') or none
+    segments: str = "none"
+    n_segments: int = 250
+    #: a segment joins M_seg when this fraction of it carries motion evidence
+    seg_fraction: float = 0.5
+    #: ... or when the mover track covers this fraction of it
+    track_fraction: float = 0.5
+    #: carry the previous mask along the flow (mover tracks) ...
+    track: bool = True
+    #: ... losing this factor of strength per frame without fresh evidence (0.9: ~6 frames)
+    track_decay: float = 0.8
+    #: ... except where the track saw fresh evidence in this many frames: a confirmed mover stays
+    #: masked while the flow carries it (0: always fade)
+    permanent_after: int = 5
+    #: also test the rigid-flow residual against the static map's depth (sees motion along
+    #: epipolar lines, which the Sampson distance cannot)
+    rigid: bool = True
+    #: a residual counts above max(rigid_px, rigid_factor x the frame's median residual)
+    rigid_px: float = 2.0
+    rigid_factor: float = 3.0
+    #: ... and only where the frame's colour disagrees with the rigid warp of the reference by
+    #: this many standard deviations of the grey image (kills the flow's halo around movers)
+    photo_th: float = 0.3
+    #: drop local evidence on pixels that the long-term keyframe saw as static background
+    reveal: bool = True
+    #: evidence regions and mask components smaller than this fraction of the image are noise
+    min_region: float = 0.002
+    #: dilate the final mask by this many pixels (at 320 wide): flow blurs object borders
+    dilate_px: int = 1
+    #: OpenCV DIS preset for the mask flows
+    flow_preset: str = "fast"
+    #: propagate new movers backward through earlier frames (the long-term case) ...
+    backfill: bool = True
+    #: ... at most this many frames
+    max_backfill: int = 120
+
+
+def validate_mask_config(cfg: MaskConfig) -> None:
+    def need(ok, key, what):
+        if not ok:
+            raise InputError(f"config masks.{key} = {getattr(cfg, key)!r}: expected {what}")
+    need(cfg.window >= 0 and cfg.window <= 16, "window", "an integer in 0..16")
+    need(np.isfinite(cfg.e_th_px) and cfg.e_th_px > 0, "e_th_px", "a positive distance in pixels")
+    need(0.0 <= cfg.overlap_weight <= 1.0, "overlap_weight", "a number in [0, 1]")
+    need(0.0 <= cfg.min_overlap <= 1.0, "min_overlap", "a number in [0, 1]")
+    need(cfg.max_age >= 1, "max_age", "an integer >= 1")
+    need(cfg.segments in ("superpixel", "none"), "segments", "superpixel or none")
+    need(8 <= cfg.n_segments <= 5000, "n_segments", "an integer in 8..5000")
+    need(0.0 < cfg.seg_fraction <= 1.0, "seg_fraction", "a fraction in (0, 1]")
+    need(0.0 < cfg.track_fraction <= 1.0, "track_fraction", "a fraction in (0, 1]")
+    need(0.0 <= cfg.min_region < 0.5, "min_region", "a fraction of the image in [0, 0.5)")
+    need(0 <= cfg.dilate_px <= 32, "dilate_px", "an integer in 0..32")
+    need(cfg.flow_preset in flowmod.PRESETS, "flow_preset", ", ".join(flowmod.PRESETS))
+
+
+# --- pure JAX kernels --------------------------------------------------------------------------
+
+
+@jax.jit
+def sampson_evidence(F: Float[Array, "R 3 3"], flows: Float[Array, "R H W 2"], valid: Bool[Array, "R H W"],
+                     e_th_px: Float[Array, ""]) -> Bool[Array, "R H W"]:
+    """Eq. 6 for R references at once: a pixel of I_t is dynamic against reference r when its
+    flow is forward-backward consistent and its Sampson distance to F_r is >= e_th (pixels)."""
+    d2 = jax.vmap(epipolar.sampson_map)(F, flows)  # (R, H, W) squared pixels
+    return valid & (d2 >= jnp.square(e_th_px))
+
+
+def long_term_scores(overlap: Float[Array, " K"], gap: Float[Array, " K"], candidate: Bool[Array, " K"],
+                     lam: float) -> Float[Array, " K"]:
+    """Eq. 4: λ·O(I_t, I_i) + (1-λ)·ΔT(i, t), ΔT the time gap normalised by the largest gap of
+    the candidates; non-candidates score -inf (argmax picks I*)."""
+    g = jnp.where(candidate, gap, 0.0)
+    dt = g / jnp.maximum(jnp.max(g), 1e-12)
+    return jnp.where(candidate, lam * overlap + (1.0 - lam) * dt, -jnp.inf)
+
+
+@jax.jit
+def rigid_residual(flow: Float[Array, "H W 2"], depth: Float[Array, "H W"], K: Float[Array, "3 3"],
+                   T_rt: Float[Array, "4 4"]) -> Float[Array, "H W"]:
+    """Distance (px) between where the flow sends each pixel of I_t and where a STATIC point at
+    ``depth`` would land in the reference under the relative pose T_rt (Eq. 5); inf where the
+    depth is unknown. Unlike the Sampson distance it also sees motion along epipolar lines
+    (a person walking parallel to a sideways-moving camera)."""
+    h, w = depth.shape
+    uv = pixel_grid(h, w, flow.dtype)
+    target, z = transfer_pixels(uv, jnp.where(depth > 0, depth, 1.0), K, K, T_rt)
+    err = jnp.linalg.norm(target - (uv + flow), axis=-1)
+    return jnp.where((depth > 0) & (z > 0), err, jnp.inf)
+
+
+@jax.jit
+def rigid_target(depth: Float[Array, "H W"], K: Float[Array, "3 3"], T_rt: Float[Array, "4 4"]) -> Float[Array, "H W 2"]:
+    """Where each pixel of I_t lands in the reference if it is a static point at ``depth``."""
+    h, w = depth.shape
+    target, _ = transfer_pixels(pixel_grid(h, w, depth.dtype), jnp.where(depth > 0, depth, 1.0), K, K, T_rt)
+    return target
+
+
+@jax.jit
+def rigid_photometric_residual(gray_t: Float[Array, "H W"], gray_r: Float[Array, "H W"], depth: Float[Array, "H W"],
+                               K: Float[Array, "3 3"], T_rt: Float[Array, "4 4"]) -> Float[Array, "H W"]:
+    """|I_t(p) - I_r(p')| with p' where a STATIC point at ``depth`` lands in the reference (Eq. 5),
+    bilinear, on locally smoothed grey images; inf where there is no depth or p' is outside.
+    Flow-free: DIS smears a mover's motion onto its static neighbours (their flow residual is
+    large), but their colour still agrees with the rigid warp."""
+    h, w = depth.shape
+    uv = pixel_grid(h, w, gray_t.dtype)
+    target, z = transfer_pixels(uv, jnp.where(depth > 0, depth, 1.0), K, K, T_rt)
+    sampled = jax.scipy.ndimage.map_coordinates(gray_r, [target[..., 1], target[..., 0]], order=1, mode="nearest")
+    inside = ((target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1))
+    return jnp.where((depth > 0) & (z > 0) & inside, jnp.abs(gray_t - sampled), jnp.inf)
+
+
+def rigid_photometric_residual_reference(gray_t, gray_r, depth, K, T_rt) -> np.ndarray:
+    """Slow reference of :func:`rigid_photometric_residual`, pixel by pixel."""
+    h, w = depth.shape
+    out = np.full((h, w), np.inf)
+    Kinv = np.linalg.inv(K)
+    for v in range(h):
+        for u in range(w):
+            d = depth[v, u]
+            if d <= 0:
+                continue
+            X = T_rt[:3, :3] @ (d * Kinv @ np.array([u, v, 1.0])) + T_rt[:3, 3]
+            if X[2] <= 0:
+                continue
+            x, y = (K @ (X / X[2]))[:2]
+            if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
+                continue
+            x0, y0 = min(int(np.floor(x)), w - 2), min(int(np.floor(y)), h - 2)
+            a, b = x - x0, y - y0
+            val = ((1 - a) * (1 - b) * gray_r[y0, x0] + a * (1 - b) * gray_r[y0, x0 + 1]
+                   + (1 - a) * b * gray_r[y0 + 1, x0] + a * b * gray_r[y0 + 1, x0 + 1])
+            out[v, u] = abs(gray_t[v, u] - val)
+    return out
+
+
+def smoothed_gray(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey in [0, 1], 5x5 box-filtered and normalised to zero mean and unit
+    standard deviation over the image (auto-exposure changes the brightness between frames)."""
+    g = cv2.blur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0, (PHOTO_BLUR, PHOTO_BLUR))
+    return ((g - g.mean()) / max(float(g.std()), 1e-3)).astype(np.float32)
+
+
+@jax.jit
+def rigid_tests(flows: Float[Array, "R H W 2"], depth: Float[Array, "H W"], K: Float[Array, "3 3"],
+                T_rt: Float[Array, "R 4 4"], gray_t: Float[Array, "H W"], grays_r: Float[Array, "R H W"]):
+    """The rigid-flow residual, the rigid photometric residual and the rigid landing points of
+    I_t's pixels for R references at once -> ((R, H, W), (R, H, W), (R, H, W, 2))."""
+    res = jax.vmap(rigid_residual, (0, None, None, 0))(flows, depth, K, T_rt)
+    photo = jax.vmap(rigid_photometric_residual, (None, 0, None, None, 0))(gray_t, grays_r, depth, K, T_rt)
+    tgt = jax.vmap(rigid_target, (None, None, 0))(depth, K, T_rt)
+    return res, photo, tgt
+
+
+def rigid_residual_reference(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, T_rt: np.ndarray) -> np.ndarray:
+    """Slow reference of :func:`rigid_residual`, pixel by pixel."""
+    h, w = depth.shape
+    out = np.full((h, w), np.inf)
+    Kinv = np.linalg.inv(K)
+    for v in range(h):
+        for u in range(w):
+            d = depth[v, u]
+            if d <= 0:
+                continue
+            X = T_rt[:3, :3] @ (d * Kinv @ np.array([u, v, 1.0])) + T_rt[:3, 3]
+            if X[2] <= 0:
+                continue
+            p = K @ (X / X[2])
+            out[v, u] = np.hypot(p[0] - (u + flow[v, u, 0]), p[1] - (v + flow[v, u, 1]))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("lam", "min_overlap", "size"))
+def _long_term(depths: Float[Array, "K h w"], K: Float[Array, "3 3"], T_ti: Float[Array, "K 4 4"],
+               gap: Float[Array, " K"], real: Bool[Array, " K"], min_overlap: float, lam: float,
+               size: tuple[int, int]):
+    """Overlaps of K keyframes with I_t and their Eq. 4 scores (padded rows: real = False)."""
+    ov = jax.vmap(lambda d, T: overlap_ratio(d, K, K, T, size))(depths, T_ti)
+    return ov, long_term_scores(ov, gap, real & (ov >= min_overlap), lam)
+
+
+@functools.partial(jax.jit, static_argnames=("n_labels",))
+def segment_fractions(labels: Int[Array, "H W"], values: Float[Array, "H W"], weight: Float[Array, "H W"],
+                      n_labels: int) -> Float[Array, " L"]:
+    """Weighted mean of ``values`` over each segment label 0..n_labels-1 (0 where a segment
+    has no weight)."""
+    flat = labels.reshape(-1)
+    wv = weight.reshape(-1)
+    s = jax.ops.segment_sum(values.reshape(-1) * wv, flat, num_segments=n_labels)
+    c = jax.ops.segment_sum(wv, flat, num_segments=n_labels)
+    return jnp.where(c > 0, s / jnp.maximum(c, 1e-12), 0.0)
+
+
+def segment_vote(labels: Int[Array, "H W"], evidence: Float[Array, "H W"], textured: Float[Array, "H W"],
+                 track: Float[Array, "H W"], n_labels: int, seg_fraction: float,
+                 track_fraction: float) -> Bool[Array, "H W"]:
+    """M_seg: every pixel of a segment in which the motion evidence covers ``seg_fraction`` of
+    the textured pixels (only they can carry evidence), or the mover track ``track_fraction``
+    of all pixels."""
+    fe = segment_fractions(labels, evidence, textured, n_labels)
+    ft = segment_fractions(labels, track, jnp.ones_like(track), n_labels)
+    return ((fe >= seg_fraction) | (ft >= track_fraction))[labels]
+
+
+def segment_vote_reference(labels: np.ndarray, evidence: np.ndarray, textured: np.ndarray, track: np.ndarray,
+                           seg_fraction: float, track_fraction: float) -> np.ndarray:
+    """Slow reference of :func:`segment_vote`: one segment at a time."""
+    out = np.zeros(labels.shape, bool)
+    for lab in np.unique(labels):
+        sel = labels == lab
+        tex = textured[sel]
+        fe = (evidence[sel] * tex).sum() / tex.sum() if tex.sum() > 0 else 0.0
+        if fe >= seg_fraction or track[sel].mean() >= track_fraction:
+            out[sel] = True
+    return out
+
+
+def textured(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool: enough local structure (min eigenvalue of the structure tensor) for the flow
+    to be trusted. On flat walls and floors DIS interpolates: its flow is smooth, passes the
+    forward-backward check, and is still wrong by a pixel or more."""
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    return cv2.cornerMinEigenVal(gray, TEXTURE_BLOCK, 3) >= TEXTURE_MIN_EIG
+
+
+# --- host helpers ------------------------------------------------------------------------------
+
+
+def drop_small(mask: np.ndarray, min_pixels: int) -> np.ndarray:
+    """Remove 8-connected components of fewer than ``min_pixels`` pixels."""
+    if min_pixels <= 1 or not mask.any():
+        return mask
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_pixels
+    return keep[lab]
+
+
+def new_regions(mask: np.ndarray, tracked: np.ndarray, min_pixels: int) -> np.ndarray:
+    """Connected components of ``mask`` of at least ``min_pixels`` that do not touch the
+    ``tracked`` mask at all: movers seen for the first time (a component that touches the
+    track is the same mover, grown)."""
+    if not mask.any():
+        return mask
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    touched = np.zeros(n, bool)
+    touched[np.unique(lab[tracked & mask])] = True
+    keep = (stats[:, cv2.CC_STAT_AREA] >= min_pixels) & ~touched
+    keep[0] = False
+    return keep[lab]
+
+
+def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The 8-connected components of ``mask`` that contain at least one ``seeds`` pixel."""
+    if not (mask & seeds).any():
+        return np.zeros_like(mask)
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(lab[mask & seeds])] = True
+    keep[0] = False
+    return keep[lab]
+
+
+def superpixels(rgb: np.ndarray, n_segments: int) -> tuple[np.ndarray, int]:
+    """SLIC superpixels of an (H, W, 3) uint8 image at SEGMENT_SCALE, labels upsampled to
+    (H, W) int32 (nearest). -> (labels, number of labels)."""
+    from skimage.segmentation import slic
+
+    h, w = rgb.shape[:2]
+    sw, sh = max(8, int(round(w * SEGMENT_SCALE))), max(8, int(round(h * SEGMENT_SCALE)))
+    small = cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA)
+    lab = slic(small, n_segments=n_segments, compactness=10.0, start_label=0, max_num_iter=5)
+    lab = cv2.resize(lab.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    return lab, int(lab.max()) + 1
+
+
+def carry(mask: np.ndarray, flow_to_prev: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """A mask of the previous frame carried into the current one: pixel p takes the previous
+    mask at p + flow(p) (flow from the current to the previous frame), as a float in [0, 1]."""
+    h, w = mask.shape
+    grid = flowmod.pixel_grid(h, w) + flow_to_prev
+    out = cv2.remap(mask.astype(np.float32), grid[..., 0], grid[..., 1], interpolation=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return out
+
+
+@dataclasses.dataclass
+class KeyframeView:
+    frame: int
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (h, w) subsampled pseudo-depth (0 unknown)
+    w2c: np.ndarray  # (4, 4)
+
+
+@dataclasses.dataclass
+class MaskResult:
+    mask: np.ndarray  # (H, W) bool, True = dynamic
+    long_term: int  # frame of I* (-1: none)
+    stats: dict
+    #: earlier frames whose masks the backfill extended -> their new mask
+    changed: dict = dataclasses.field(default_factory=dict)
+
+
+class MotionMasker:
+    """Per-frame motion masks of a sequence, fed frame by frame (host side).
+
+    ``masker(t, rgb, w2c)`` -> :class:`MaskResult` for frame t; ``masker.add_keyframe(...)``
+    makes a frame a long-term candidate. The masker keeps the last ``window`` frames and the
+    frame-to-frame flows (for :meth:`backfill`).
+    """
+
+    def __init__(self, K: np.ndarray, size: tuple[int, int], cfg: MaskConfig):
+        validate_mask_config(cfg)
+        self.cfg = cfg
+        self.K = np.asarray(K, np.float64)
+        self.w, self.h = size
+        self.px = self.w / REFERENCE_WIDTH
+        self.dis = flowmod.make_dis(cfg.flow_preset)
+        self.keyframes: list[KeyframeView] = []
+        self.recent: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, rgb, w2c) of the local window
+        self.prev_strength: np.ndarray | None = None
+        self.prev_count: np.ndarray | None = None
+        self.prev_frame: int | None = None
+        #: frame t -> flow from t to the previous processed frame (float16, for backfill)
+        self.back_flows: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        self.masks: dict[int, np.ndarray] = {}
+        self.min_pixels = int(round(cfg.min_region * self.w * self.h))
+        s = OVERLAP_SUBSAMPLE
+        self.K_small = self.K.copy()
+        self.K_small[:2] /= s
+        self.K_small[:2, 2] = (self.K[:2, 2] + 0.5) / s - 0.5
+        self.small = (max(1, self.w // s), max(1, self.h // s))
+
+    # -- long-term keyframe (Eq. 4) --
+    def add_keyframe(self, frame: int, rgb: np.ndarray, depth: np.ndarray, w2c: np.ndarray) -> None:
+        d = cv2.resize(np.asarray(depth, np.float32), self.small, interpolation=cv2.INTER_NEAREST)
+        self.keyframes.append(KeyframeView(frame, rgb, d, np.asarray(w2c, np.float64)))
+
+    def select_long_term(self, t: int, w2c_t: np.ndarray):
+        """Eq. 4 over the keyframes outside the local window -> (index, candidates, overlaps) or None."""
+        cfg = self.cfg
+        window = {f for f, _, _ in self.recent}
+        cands = [k for k in self.keyframes if k.frame < t and t - k.frame <= cfg.max_age and k.frame not in window]
+        if not cands:
+            return None
+        n = len(cands)
+        pad = 1 << (n - 1).bit_length()  # a few padded shapes: one compile each
+        depths = np.zeros((pad,) + cands[0].depth.shape, np.float32)
+        T = np.tile(np.eye(4, dtype=np.float32), (pad, 1, 1))
+        gap = np.zeros(pad, np.float32)
+        for i, k in enumerate(cands):
+            depths[i], T[i], gap[i] = k.depth, w2c_t @ np.linalg.inv(k.w2c), t - k.frame
+        # O(I_t, I_i) measured from the keyframe's side: its pixels (it carries the depth) that
+        # land in I_t
+        ov, scores = _long_term(jnp.asarray(depths), jnp.asarray(self.K_small, jnp.float32), jnp.asarray(T),
+                                jnp.asarray(gap), jnp.asarray(np.arange(pad) < n), cfg.min_overlap,
+                                cfg.overlap_weight, self.small)
+        ov, scores = np.asarray(ov)[:n], np.asarray(scores)[:n]
+        if not np.isfinite(scores).any():
+            return None
+        return int(np.argmax(scores)), cands, ov
+
+    # -- one frame --
+    def _evidence(self, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None,
+                  w2c_t: np.ndarray, ref_masks: list, has_global: bool):
+        """Flows I_t -> each reference (rgb, w2c), F per flow, per-reference evidence (R, H, W)
+        bool: Sampson (Eq. 6) or, with a depth of I_t, the rigid-flow residual."""
+        cfg = self.cfg
+        flows, valid, Fs = [], [], []
+        if not refs:
+            return [], np.zeros((0, self.h, self.w), bool)
+        for im, _ in refs:
+            fl = flowmod.flow_with_check(rgb, im, preset=cfg.flow_preset, dis=self.dis)
+            try:
+                res = epipolar.estimate_fundamental(fl.flow, fl.confidence, min_confidence=F_MIN_CONFIDENCE,
+                                                    max_points=F_MAX_POINTS)
+                F, good = res.F, True
+            except (InputError, cv2.error):  # no camera motion or no consistent flow: no evidence from it
+                F, good = np.eye(3), False
+            flows.append(fl)
+            Fs.append(F)
+            valid.append(fl.valid & good)
+        ev = np.array(sampson_evidence(jnp.asarray(np.stack(Fs), jnp.float32),
+                                         jnp.asarray(np.stack([f.flow for f in flows])), jnp.asarray(np.stack(valid)),
+                                         jnp.float32(cfg.e_th_px * self.px)))
+        if cfg.rigid and depth is not None and (depth > 0).any():
+            Kj = jnp.asarray(self.K, jnp.float32)
+            T_rt = np.stack([w2c_r @ np.linalg.inv(w2c_t) for _, w2c_r in refs]).astype(np.float32)
+            res, photo, tgt = (np.asarray(x) for x in rigid_tests(
+                jnp.asarray(np.stack([f.flow for f in flows])), jnp.asarray(depth, jnp.float32), Kj, jnp.asarray(T_rt),
+                jnp.asarray(smoothed_gray(rgb)), jnp.asarray(np.stack([smoothed_gray(im) for im, _ in refs]))))
+            seen = np.zeros((self.h, self.w), bool)
+            for r, fl in enumerate(flows):
+                fin = np.isfinite(res[r]) & fl.valid
+                if fin.sum() < 0.05 * fin.size:
+                    continue
+                # the static scene's residual (pose and depth errors) sets the scale
+                thr = max(cfg.rigid_px * self.px, cfg.rigid_factor * float(np.median(res[r][fin])))
+                consistent = fl.fb_error < np.maximum(flowmod.FB_THRESHOLD_PX, RIGID_FB_RATIO * res[r])
+                ev[r] |= np.isfinite(res[r]) & (res[r] >= thr) & consistent & (photo[r] >= cfg.photo_th)
+                if r == 0 and has_global:
+                    # background that a mover hid in the recent frames but the long-term keyframe saw:
+                    # it agrees in colour with the rigid warp of I*, so it is revealed, not moving
+                    seen = photo[0] < cfg.photo_th
+                    if ref_masks[0] is not None:
+                        seen &= cv2.remap(ref_masks[0].astype(np.uint8), tgt[0][..., 0], tgt[0][..., 1],
+                                          cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1) == 0
+            if has_global and cfg.reveal:
+                ev[1:] &= ~seen[None]
+        return flows, ev
+
+    def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None) -> MaskResult:
+        """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (H, W) of the static map
+        at t, 0 = unknown, or None)."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        blank = np.zeros((self.h, self.w), bool)
+        if not cfg.enabled:
+            self.masks[t] = blank
+            return MaskResult(blank, -1, {"dynamic": 0.0, "ms": 0.0})
+        refs, names, ref_masks = [], [], []
+        lt = -1
+        if cfg.long_term:
+            sel = self.select_long_term(t, w2c_t)
+            if sel is not None:
+                k, cands, _ = sel
+                lt = cands[k].frame
+                refs.append((cands[k].rgb, cands[k].w2c))
+                names.append("global")
+                ref_masks.append(self.masks.get(lt))
+        window = self.recent[-cfg.window:] if cfg.window > 0 else []
+        for f, im, T in reversed(window):
+            refs.append((im, T))
+            ref_masks.append(self.masks.get(f))
+            names.append(f"local{t - f}")
+        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global")
+        tex = textured(rgb)
+        votes = ev.sum(axis=0) if len(refs) else np.zeros((self.h, self.w), int)
+        raw = drop_small((votes >= min(cfg.min_votes, len(refs))) & tex, self.min_pixels) if len(refs) else blank
+        m_global = drop_small(ev[0], self.min_pixels) if names and names[0] == "global" else blank
+        # mover track: the previous track strength carried along the flow to the previous frame
+        carried = np.zeros((self.h, self.w), np.float32)
+        count = np.zeros((self.h, self.w), np.float32)
+        prev_idx = next((i for i, nm in enumerate(names) if nm.startswith("local")), None)
+        if prev_idx is not None:
+            f_prev = window[-1][0]
+            fl = flows[prev_idx]
+            if cfg.backfill:  # the flow t-1 -> t on t-1's pixels carries a mask of t back to t-1
+                self.back_flows[t] = (f_prev, fl.flow_bw.astype(np.float16))
+                for old in [f for f in self.back_flows if f < t - cfg.max_backfill]:
+                    del self.back_flows[old]
+            if cfg.track and self.prev_strength is not None and self.prev_frame == f_prev:
+                carried = carry(self.prev_strength, fl.flow)
+                count = carry(self.prev_count, fl.flow)
+                # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
+                # down is still movable
+                permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
+                carried = np.where(permanent, carried, carried * cfg.track_decay)
+
+        n_seg = 0
+        if cfg.segments == "superpixel":
+            labels, n_seg = superpixels(rgb, cfg.n_segments)
+            lab, rj, tj = jnp.asarray(labels), jnp.asarray(raw, jnp.float32), jnp.asarray(tex, jnp.float32)
+            fresh = raw | np.asarray(segment_vote(lab, rj, tj, jnp.zeros((self.h, self.w), jnp.float32), n_seg,
+                                                  cfg.seg_fraction, 2.0))
+        else:
+            fresh = raw
+        # the track adds pixels, not segments: a false positive must not grow from frame to frame
+        mask = fresh | (carried >= cfg.track_fraction)
+        mask = drop_small(mask, self.min_pixels)
+        # strength: 1 where there is fresh evidence, the decayed carried value elsewhere in the mask
+        strength = np.where(fresh & mask, 1.0, np.where(mask, carried, 0.0)).astype(np.float32)
+        count_before = count
+        count = np.where(mask, np.minimum(count + fresh, 1e3), 0.0).astype(np.float32)
+        r = int(round(cfg.dilate_px * self.px))
+        if r > 0 and mask.any():
+            mask = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
+        self.prev_strength, self.prev_count, self.prev_frame = strength, count, t
+        changed: dict[int, np.ndarray] = {}
+        if cfg.backfill:
+            # a mover just confirmed (evidence in permanent_after frames, or a large region seen for
+            # the first time when permanence is off): it was there before, still (the long-term case)
+            # or entering; carry its whole mask component back through the earlier frames
+            if cfg.permanent_after > 0:
+                th = cfg.permanent_after - 0.5
+                born = (count >= th) & (count_before < th)
+                new = components_touching(mask, born) & ~components_touching(mask, count_before >= th)
+            else:
+                new = new_regions(fresh & mask, carried >= 0.5, BACKFILL_MIN_REGIONS * self.min_pixels)
+            if new.any():
+                changed = self.backfill(t, new)
+        self.recent = (self.recent + [(t, rgb, np.asarray(w2c_t, np.float64))])[-max(cfg.window, 1):]
+        self.masks[t] = mask
+        stats = {"dynamic": float(mask.mean()), "global": float(m_global.mean()), "evidence": float(raw.mean()),
+                 "track": float((carried >= 0.5).mean()), "refs": len(refs), "long_term": lt,
+                 "segments": n_seg, "backfilled": len(changed), "ms": 1000 * (time.perf_counter() - t0)}
+        return MaskResult(mask, lt, stats, changed)
+
+    def backfill(self, t: int, region: np.ndarray) -> dict[int, np.ndarray]:
+        """Carry ``region`` (a mask of frame t) back through the stored frame-to-frame flows and
+        add it to the earlier masks, until it leaves the image, shrinks below min_region or
+        max_backfill frames are done. -> {frame: its updated mask}."""
+        changed = {}
+        cur, f = region.astype(np.float32), t
+        for _ in range(self.cfg.max_backfill):
+            if f not in self.back_flows:
+                break
+            f_prev, fw = self.back_flows[f]
+            cur = carry(cur, fw.astype(np.float32))
+            m = drop_small(cur >= 0.5, self.min_pixels)
+            if not m.any() or f_prev not in self.masks:
+                break
+            old = self.masks[f_prev]
+            if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass
+                self.masks[f_prev] = old | m
+                changed[f_prev] = self.masks[f_prev]
+            cur, f = m.astype(np.float32), f_prev
+        return changed
+
+
+@jax.jit
+def anchored_in_mask(means: Float[Array, "M 3"], anchor: Int[Array, " M"], frame: Int[Array, ""],
+                     w2c: Float[Array, "4 4"], K: Float[Array, "3 3"], mask: Bool[Array, "H W"]) -> Bool[Array, " M"]:
+    """Gaussians spawned by keyframe ``frame`` whose centre projects into its motion mask: they
+    were seeded on a mover (the mask of that keyframe grew after it was mapped)."""
+    h, w = mask.shape
+    p = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = jnp.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
+    u = jnp.round(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(jnp.int32)
+    v = jnp.round(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(jnp.int32)
+    inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return (anchor == frame) & inside & mask[jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)]

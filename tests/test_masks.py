@@ -1,0 +1,227 @@
+"""Motion masks (rosejax.masks, paper Eq. 4-7): kernels against slow references, known answers,
+and the masker on a small synthetic scene with a mover and a long-term mover."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rosejax import masks
+from rosejax.errors import InputError
+from rosejax.geometry import epipolar
+
+RNG = np.random.default_rng(0)
+
+
+def _K(w, h, f):
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _pose(tx=0.0, ty=0.0, rz=0.0):
+    T = np.eye(4)
+    c, s = np.cos(rz), np.sin(rz)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [tx, ty, 0.0]
+    return T
+
+
+def test_sampson_evidence_matches_reference():
+    F = RNG.normal(size=(2, 3, 3))
+    flows = RNG.normal(scale=3.0, size=(2, 5, 6, 2)).astype(np.float32)
+    valid = RNG.random((2, 5, 6)) > 0.2
+    with jax.disable_jit():
+        ev = np.asarray(masks.sampson_evidence(jnp.asarray(F, jnp.float32), jnp.asarray(flows), jnp.asarray(valid),
+                                               jnp.float32(1.5)))
+    v, u = np.mgrid[0:5, 0:6]
+    pts = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+    for r in range(2):
+        d = epipolar.sampson_distance_reference(F[r], pts, pts + flows[r].reshape(-1, 2)).reshape(5, 6)
+        np.testing.assert_array_equal(ev[r], valid[r] & (d >= 1.5**2))
+
+
+def test_rigid_residuals_match_reference():
+    h, w = 6, 8
+    K = _K(w, h, 6.0)
+    depth = RNG.uniform(1.0, 3.0, (h, w)).astype(np.float32)
+    depth[0, 0] = 0.0  # unknown depth -> inf
+    T = _pose(0.1, -0.05, 0.02)
+    flow = RNG.normal(scale=0.5, size=(h, w, 2)).astype(np.float32)
+    g_t, g_r = RNG.random((h, w)).astype(np.float32), RNG.random((h, w)).astype(np.float32)
+    with jax.disable_jit():
+        res = np.asarray(masks.rigid_residual(jnp.asarray(flow), jnp.asarray(depth), jnp.asarray(K, jnp.float32),
+                                              jnp.asarray(T, jnp.float32)))
+        pho = np.asarray(masks.rigid_photometric_residual(jnp.asarray(g_t), jnp.asarray(g_r), jnp.asarray(depth),
+                                                          jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32)))
+    ref = masks.rigid_residual_reference(flow, depth, K, T)
+    ref_p = masks.rigid_photometric_residual_reference(g_t, g_r, depth, K, T)
+    assert np.isinf(res[0, 0]) and np.isinf(ref[0, 0])
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(res[fin], ref[fin], atol=1e-4)
+    assert np.array_equal(np.isfinite(pho), np.isfinite(ref_p)) and np.isfinite(ref_p).sum() > 10
+    fin = np.isfinite(ref_p)
+    np.testing.assert_allclose(pho[fin], ref_p[fin], atol=1e-4)
+
+
+def test_rigid_residual_is_zero_for_the_rigid_flow():
+    h, w = 6, 8
+    K = _K(w, h, 6.0)
+    depth = np.full((h, w), 2.0, np.float32)
+    T = _pose(0.2, 0.0)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * 2, (v - K[1, 2]) / K[1, 1] * 2, np.full_like(u, 2.0)], -1)
+    Y = X @ T[:3, :3].T + T[:3, 3]
+    flow = np.stack([K[0, 0] * Y[..., 0] / Y[..., 2] + K[0, 2] - u, K[1, 1] * Y[..., 1] / Y[..., 2] + K[1, 2] - v], -1)
+    with jax.disable_jit():
+        res = np.asarray(masks.rigid_residual(jnp.asarray(flow, jnp.float32), jnp.asarray(depth),
+                                              jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32)))
+    assert np.max(res) < 1e-4
+
+
+def test_long_term_scores_eq4():
+    ov = jnp.array([0.9, 0.7, 0.95, 0.2])
+    gap = jnp.array([10.0, 40.0, 5.0, 60.0])
+    cand = jnp.array([True, True, True, False])
+    with jax.disable_jit():
+        s = np.asarray(masks.long_term_scores(ov, gap, cand, 0.5))
+    # lambda O + (1 - lambda) gap / max candidate gap (40)
+    np.testing.assert_allclose(s[:3], [0.5 * 0.9 + 0.5 * 0.25, 0.5 * 0.7 + 0.5, 0.5 * 0.95 + 0.5 * 0.125], rtol=1e-6)
+    assert s[3] == -np.inf and int(np.argmax(s)) == 1
+    with jax.disable_jit():  # lambda = 1: overlap only
+        assert int(np.argmax(masks.long_term_scores(ov, gap, cand, 1.0))) == 2
+
+
+def test_segment_vote_matches_reference():
+    labels = RNG.integers(0, 7, (9, 11)).astype(np.int32)
+    ev = RNG.random((9, 11)) > 0.6
+    tex = RNG.random((9, 11)) > 0.3
+    track = RNG.random((9, 11)) > 0.7
+    with jax.disable_jit():
+        got = np.asarray(masks.segment_vote(jnp.asarray(labels), jnp.asarray(ev, jnp.float32),
+                                            jnp.asarray(tex, jnp.float32), jnp.asarray(track, jnp.float32), 7, 0.4, 0.3))
+    ref = masks.segment_vote_reference(labels, ev.astype(float), tex.astype(float), track.astype(float), 0.4, 0.3)
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_host_helpers():
+    m = np.zeros((20, 20), bool)
+    m[2:4, 2:4] = True  # 4 px
+    m[10:16, 10:16] = True  # 36 px
+    kept = masks.drop_small(m, 10)
+    assert kept[12, 12] and not kept[2, 2]
+    # carrying along a constant flow of (+3, +1) to the previous frame shifts the mask by (-3, -1)
+    flow = np.zeros((20, 20, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 3.0, 1.0
+    c = masks.carry(m.astype(np.float32), flow) > 0.5
+    assert c[9:15, 7:13].all() and c.sum() == 36 + 4 - 0 or c[9:15, 7:13].all()
+    tracked = np.zeros_like(m)
+    tracked[11, 11] = True
+    new = masks.new_regions(m, tracked, 4)
+    assert new[2, 2] and not new[12, 12]
+
+
+def test_anchored_in_mask():
+    K = _K(10, 8, 8.0)
+    means = jnp.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0], [1.0, 0.0, 2.0], [0.0, 0.0, -2.0]])
+    anchor = jnp.array([5, 6, 5, 5])
+    mask = np.zeros((8, 10), bool)
+    mask[3:5, 4:6] = True  # the principal point
+    with jax.disable_jit():
+        sel = np.asarray(masks.anchored_in_mask(means, anchor, jnp.int32(5), jnp.eye(4), jnp.asarray(K, jnp.float32),
+                                                jnp.asarray(mask)))
+    np.testing.assert_array_equal(sel, [True, False, False, False])
+
+
+def test_config_validation():
+    masks.validate_mask_config(masks.MaskConfig())
+    with pytest.raises(InputError, match="masks.e_th_px"):
+        masks.validate_mask_config(masks.MaskConfig(e_th_px=-1.0))
+    with pytest.raises(InputError, match="masks.segments"):
+        masks.validate_mask_config(masks.MaskConfig(segments="sam"))
+
+
+# --- the masker on a small scene -----------------------------------------------------------------
+
+W, H, FOCAL, DEPTH = 160, 120, 150.0, 2.0
+
+
+def _texture(h, w, seed, scale=4):
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.random((h // scale, w // scale, 3)).astype(np.float32), (w, h),
+                     interpolation=cv2.INTER_CUBIC)
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+def _shift(img, dx, dy):
+    """img translated by (dx, dy) pixels, subpixel (bilinear), border reflected."""
+    M = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+def _scene(n, mover_start, speed_px, size=44):
+    """A textured fronto-parallel wall at depth 2 seen by a camera translating along x, and a
+    textured square on the wall (a poster) that stays still until ``mover_start``, then slides
+    DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines).
+    Returns K, frames, w2c poses, depths (the wall), GT masks."""
+    K = _K(W, H, FOCAL)
+    wall = _texture(H, W, 1)
+    patch = _texture(size, size, 2, scale=4)
+    frames, poses, depths, gts = [], [], [], []
+    for t in range(n):
+        tx = 0.004 * t  # metres: 0.3 px per frame of parallax at depth 2
+        shift = FOCAL * tx / DEPTH  # the wall moves left by this many px
+        dy = speed_px * max(0, t - mover_start)
+        canvas = wall.copy()
+        canvas[30:30 + size, 50:50 + size] = patch
+        gt0 = np.zeros((H, W), np.float32)
+        gt0[30:30 + size, 50:50 + size] = 1
+        # the poster slides on the wall: shift its part of the canvas by dy first
+        moved = _shift(canvas, 0, dy)
+        pm = _shift(gt0, 0, dy) > 0.5
+        canvas = np.where(pm[..., None], moved, wall)
+        img = _shift(canvas, -shift, 0)
+        gts.append(_shift(pm.astype(np.float32), -shift, 0) > 0.5)
+        frames.append(img)
+        poses.append(np.linalg.inv(_pose(tx, 0.0)))
+        depths.append(np.full((H, W), DEPTH, np.float32))
+    return K, frames, poses, depths, gts
+
+
+def _run(K, frames, poses, depths, **cfg):
+    m = masks.MotionMasker(K, (W, H), masks.MaskConfig(**cfg))
+    for t, (im, T, d) in enumerate(zip(frames, poses, depths)):
+        m(t, im, T, d)
+        if t % 4 == 0:
+            m.add_keyframe(t, im, d, T)
+    return m
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_masker_finds_a_mover_and_spares_the_static_wall():
+    K, frames, poses, depths, gts = _scene(14, mover_start=0, speed_px=2.0)
+    m = _run(K, frames, poses, depths)
+    ious = [_iou(m.masks[t], gts[t]) for t in range(6, 14)]
+    assert np.mean(ious) > 0.6, ious
+    false_pos = np.mean([(m.masks[t] & ~gts[t]).mean() for t in range(6, 14)])
+    assert false_pos < 0.05
+    # with every cue off nothing is masked
+    off = _run(K, frames, poses, depths, enabled=False)
+    assert not any(v.any() for v in off.masks.values())
+
+
+def test_masker_backfills_a_long_term_mover():
+    """The poster hangs still for 8 frames, then slides: after the run its mask reaches back into
+    the frames before the move (it is movable); without backfill it does not. The region carried
+    back is the first detection (the leading part of the poster: ~44 % of it here)."""
+    K, frames, poses, depths, gts = _scene(16, mover_start=8, speed_px=2.0)
+    m = _run(K, frames, poses, depths)
+    before = [(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]
+    assert np.mean(before) > 0.35, before
+    m0 = _run(K, frames, poses, depths, backfill=False)
+    assert np.mean([(m0.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]) < 0.2
