@@ -68,6 +68,9 @@ RIGID_FB_RATIO: float = 0.3
 #: teddy_walker_dev it keeps ~90 % of the walker's pixels and drops the flat floor and walls
 TEXTURE_BLOCK: int = 5
 TEXTURE_MIN_EIG: float = 2e-5
+#: the backfill stops where the carried region's mean CIE Lab colour (OpenCV's 8-bit Lab) moved
+#: this far from the mover's at confirmation
+BACKFILL_MAX_LAB_DISTANCE: float = 12.0
 #: a new mover region must be this many times min_region to be carried back
 BACKFILL_MIN_REGIONS: int = 4
 #: box filter (px) of the grey images of the photometric test
@@ -251,6 +254,17 @@ def rigid_tests(flows: Float[Array, "R H W 2"], depth: Float[Array, "H W"], K: F
     return res, photo, tgt
 
 
+def map_agrees(rgb: np.ndarray, map_rgb: np.ndarray, seen: np.ndarray, photo_th: float) -> np.ndarray:
+    """(H, W) bool: where the static map's render matches the frame, in 5x5-smoothed grey
+    normalised to zero mean and unit std over the pixels the map covers (exposure differs)."""
+    if seen.sum() < 16:
+        return np.zeros(seen.shape, bool)
+    def norm(img):
+        g = cv2.blur(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0, (PHOTO_BLUR, PHOTO_BLUR))
+        return (g - g[seen].mean()) / max(float(g[seen].std()), 1e-3)
+    return seen & (np.abs(norm(rgb) - norm(map_rgb)) < photo_th)
+
+
 def rigid_residual_reference(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, T_rt: np.ndarray) -> np.ndarray:
     """Slow reference of :func:`rigid_residual`, pixel by pixel."""
     h, w = depth.shape
@@ -423,6 +437,8 @@ class MotionMasker:
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
         self.back_flows: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
         self.masks: dict[int, np.ndarray] = {}
+        #: frame -> its CIE Lab image (uint8), for the backfill's appearance check
+        self.lab: dict[int, np.ndarray] = {}
         self.min_pixels = int(round(cfg.min_region * self.w * self.h))
         s = OVERLAP_SUBSAMPLE
         self.K_small = self.K.copy()
@@ -508,9 +524,10 @@ class MotionMasker:
                 ev[1:] &= ~seen[None]
         return flows, ev
 
-    def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None) -> MaskResult:
+    def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
+                 map_rgb: np.ndarray | None = None) -> MaskResult:
         """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (H, W) of the static map
-        at t, 0 = unknown, or None)."""
+        at t, 0 = unknown, or None; map_rgb (H, W, 3) uint8 its colour, where depth > 0)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         blank = np.zeros((self.h, self.w), bool)
@@ -548,12 +565,19 @@ class MotionMasker:
                 self.back_flows[t] = (f_prev, fl.flow_bw.astype(np.float16))
                 for old in [f for f in self.back_flows if f < t - cfg.max_backfill]:
                     del self.back_flows[old]
+                    self.lab.pop(old, None)
+        if cfg.backfill:
+            self.lab[t] = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
             if cfg.track and self.prev_strength is not None and self.prev_frame == f_prev:
                 carried = carry(self.prev_strength, fl.flow)
                 count = carry(self.prev_count, fl.flow)
                 # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
                 # down is still movable
                 permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
+                if map_rgb is not None and depth is not None:
+                    # ... unless the static map agrees with what is seen there (a false alarm that
+                    # got confirmed must not stay forever)
+                    permanent &= ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
                 carried = np.where(permanent, carried, carried * cfg.track_decay)
 
         n_seg = 0
@@ -601,6 +625,7 @@ class MotionMasker:
         max_backfill frames are done. -> {frame: its updated mask}."""
         changed = {}
         cur, f = region.astype(np.float32), t
+        look = self.lab[t][region].mean(0) if t in self.lab else None
         for _ in range(self.cfg.max_backfill):
             if f not in self.back_flows:
                 break
@@ -608,6 +633,11 @@ class MotionMasker:
             cur = carry(cur, fw.astype(np.float32))
             m = drop_small(cur >= 0.5, self.min_pixels)
             if not m.any() or f_prev not in self.masks:
+                break
+            # the object must still be there: a mover that walked in leaves the carried region on
+            # background, which looks different (a chair that stood still looks the same)
+            if look is not None and f_prev in self.lab and \
+                    np.linalg.norm(self.lab[f_prev][m].mean(0) - look) > BACKFILL_MAX_LAB_DISTANCE:
                 break
             old = self.masks[f_prev]
             if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass

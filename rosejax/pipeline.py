@@ -29,7 +29,7 @@ from rosejax.errors import InputError
 from rosejax.geometry import flow as flowmod
 from rosejax.geometry import twoview
 from rosejax.io import Sequence, Trajectory, open_sequence
-from rosejax.features import encode_map, fit_sequence_autoencoder, make_provider
+from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
 from rosejax.refine import RefineParams, Views, refine_global
@@ -135,6 +135,17 @@ def validate_config(cfg: dict) -> None:
         if key.startswith("lr_"):
             need(math.isfinite(v) and 0 <= v < 1, f"mapping.{key}", "a step size in [0, 1)")
     validate_mask_config(mask_config(cfg))
+    fc = cfg["features"]
+    need(fc["provider"] in PROVIDER_NAMES, "features.provider", ", ".join(PROVIDER_NAMES))
+    need(isinstance(fc["d_sem"], int) and 1 <= fc["d_sem"] <= 64, "features.d_sem", "an integer in 1..64")
+    need(isinstance(fc["ae_frames"], int) and fc["ae_frames"] >= 1, "features.ae_frames", "an integer >= 1")
+    need(fc["ae_steps"] >= 1 and fc["ae_samples_per_frame"] >= 16, "features.ae_steps", "ae_steps >= 1 and "
+         "ae_samples_per_frame >= 16")
+    for key in ("w_sem", "w_sc", "w_occ", "occ_gain"):
+        v = cfg["mapping"][key]
+        need(math.isfinite(v) and v >= 0, f"mapping.{key}", "a weight >= 0")
+    need(cfg["mapping"]["sc_factor"] in (1, 2, 4), "mapping.sc_factor", "1, 2 or 4")
+    need(cfg["mapping"]["sc_every"] >= 1, "mapping.sc_every", "an integer >= 1")
 
 
 def _get(cfg, dotted):
@@ -275,11 +286,13 @@ class Stepper:
 
 
 @functools.partial(jax.jit, static_argnames=("capacity",))
-def _map_depth(pool: GaussianPool, w2c, camera: Camera, capacity: int):
-    """Depth of the map's surface at a pose, 0 where it is transparent (alpha <= 0.5)."""
+def _map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
+    """Depth of the map's surface at a pose (0 where it is transparent, alpha <= 0.5) and its
+    colour (uint8-range float, 0 where transparent)."""
     out = render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=capacity)
     d = out.depth / jnp.maximum(out.alpha, 1e-6)
-    return jnp.where((out.alpha > 0.5) & jnp.isfinite(d), d, 0.0)
+    seen = (out.alpha > 0.5) & jnp.isfinite(d)
+    return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0)
 
 
 def _semantic_model(seq: Sequence, cfg: dict, cache: FrameCache, first: int, log):
@@ -455,13 +468,14 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         return out
 
     def motion_mask(t, rgb, w2c_guess):
-        """M_t, with the static map's depth at the guessed pose for the rigid-flow test."""
+        """M_t, with the static map's depth and colour at the guessed pose (rigid-flow test, track check)."""
         t0 = time.perf_counter()
-        d_map = None
-        if mcfg.enabled and mcfg.rigid and int(jnp.sum(state.pool.active)) > 0:
-            d_map = np.asarray(_map_depth(state.pool, jnp.asarray(w2c_guess, jnp.float32), camera,
-                                          stepper.params.capacity))
-        res = masker(t, rgb, w2c_guess, d_map)
+        d_map = c_map = None
+        if mcfg.enabled and int(jnp.sum(state.pool.active)) > 0:
+            d_map, c_map = (np.asarray(x) for x in _map_view(state.pool, jnp.asarray(w2c_guess, jnp.float32),
+                                                             camera, stepper.params.capacity))
+            c_map = c_map.astype(np.uint8)
+        res = masker(t, rgb, w2c_guess, d_map, c_map)
         res.stats["ms"] = 1000 * (time.perf_counter() - t0)
         frame_ms["mask"].append(res.stats["ms"])
         mask_log.append(dict(frame=t, **res.stats))

@@ -188,6 +188,13 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert metrics["ate_sim3_cm"] / 100 < 0.08 * path
     assert (out / "mesh.ply").stat().st_size > 0 and (out / "config.yaml").is_file()
     assert not list(tmp_path.glob(".run-*"))  # no temporary left behind
+    # motion masks on a static room: (nearly) nothing is dynamic; per-frame statistics in the log
+    assert metrics["mask_mean_dynamic"] < 0.05
+    assert sum(line.startswith("mask ") for line in (out / "log.txt").read_text().splitlines()) == 30
+    # semantic features: a provider ran and each keyframe has its PCA picture
+    assert metrics["feature_provider"] in ("files", "dino", "plain")
+    n_kf = sum(1 for line in (out / "keyframes.txt").read_text().splitlines() if not line.startswith("#"))
+    assert len(list((out / "semantics").glob("*.png"))) == n_kf
     # the render command: keyframes only, input resolution, named after the input frames
     from rosejax.render.__main__ import main as render_main
 
@@ -222,6 +229,11 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
     assert "at least 2" in err[-1] and not out.exists()
     assert main([str(one), "--out", str(out), "--set", "keyframes.ring_size=0"]) == 2
     assert "keyframes.ring_size" in capsys.readouterr().err
+    for bad, key in (("masks.e_th_px=-1", "masks.e_th_px"), ("masks.bogus=1", "bogus"),
+                     ("features.provider=sam9", "features.provider"), ("mapping.w_sc=-0.5", "mapping.w_sc")):
+        assert main([str(one), "--out", str(out), "--set", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and key in err[0] and not out.exists()
 
 
 def test_render_command_names_a_missing_run(tmp_path, capsys):
