@@ -479,7 +479,8 @@ class MotionMasker:
     def _evidence(self, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None,
                   w2c_t: np.ndarray, ref_masks: list, has_global: bool):
         """Flows I_t -> each reference (rgb, w2c), F per flow, per-reference evidence (R, H, W)
-        bool: Sampson (Eq. 6) or, with a depth of I_t, the rigid-flow residual."""
+        bool: the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test when I_t has a
+        map depth; then the long-term keyframe's reveal veto on the local references."""
         cfg = self.cfg
         flows, valid, Fs = [], [], []
         if not refs:
