@@ -68,9 +68,9 @@ RIGID_FB_RATIO: float = 0.3
 #: teddy_walker_dev it keeps ~90 % of the walker's pixels and drops the flat floor and walls
 TEXTURE_BLOCK: int = 5
 TEXTURE_MIN_EIG: float = 2e-5
-#: the backfill stops where the carried region's mean CIE Lab colour (OpenCV's 8-bit Lab) moved
-#: this far from the mover's at confirmation
-BACKFILL_MAX_LAB_DISTANCE: float = 12.0
+#: the backfill stops where the carried pixels stop matching (median CIE Lab distance, OpenCV's
+#: 8-bit Lab) the pixels they were carried from
+BACKFILL_MAX_LAB_DISTANCE: float = 25.0
 #: a new mover region must be this many times min_region to be carried back
 BACKFILL_MIN_REGIONS: int = 4
 #: box filter (px) of the grey images of the photometric test
@@ -363,6 +363,18 @@ def new_regions(mask: np.ndarray, tracked: np.ndarray, min_pixels: int) -> np.nd
     return keep[lab]
 
 
+def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next: np.ndarray,
+                   region: np.ndarray) -> float:
+    """Median CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between the pixels of ``region``
+    in the earlier frame and the pixels of the later frame the flow sends them to."""
+    h, w = region.shape
+    grid = flowmod.pixel_grid(h, w) + flow_prev_to_next
+    a = cv2.blur(lab_prev.astype(np.float32), (3, 3))
+    b = cv2.remap(cv2.blur(lab_next.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE)
+    return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
+
+
 def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """The 8-connected components of ``mask`` that contain at least one ``seeds`` pixel."""
     if not (mask & seeds).any():
@@ -626,19 +638,20 @@ class MotionMasker:
         max_backfill frames are done. -> {frame: its updated mask}."""
         changed = {}
         cur, f = region.astype(np.float32), t
-        look = self.lab[t][region].mean(0) if t in self.lab else None
         for _ in range(self.cfg.max_backfill):
             if f not in self.back_flows:
                 break
             f_prev, fw = self.back_flows[f]
-            cur = carry(cur, fw.astype(np.float32))
+            fw = fw.astype(np.float32)
+            cur = carry(cur, fw)
             m = drop_small(cur >= 0.5, self.min_pixels)
             if not m.any() or f_prev not in self.masks:
                 break
-            # the object must still be there: a mover that walked in leaves the carried region on
-            # background, which looks different (a chair that stood still looks the same)
-            if look is not None and f_prev in self.lab and \
-                    np.linalg.norm(self.lab[f_prev][m].mean(0) - look) > BACKFILL_MAX_LAB_DISTANCE:
+            # the object must still be there: each carried pixel must look like the pixel of the
+            # later frame it was carried from. A mover that appeared or walked in leaves the carried
+            # region on background that looked different before; a chair that stood still agrees
+            if f in self.lab and f_prev in self.lab and \
+                    carry_mismatch(self.lab[f_prev], self.lab[f], fw, m) > BACKFILL_MAX_LAB_DISTANCE:
                 break
             old = self.masks[f_prev]
             if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass

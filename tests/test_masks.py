@@ -161,11 +161,12 @@ def _shift(img, dx, dy):
                           borderMode=cv2.BORDER_REFLECT)
 
 
-def _scene(n, mover_start, speed_px, size=44):
+def _scene(n, mover_start, speed_px, size=44, appear=0):
     """A textured fronto-parallel wall at depth 2 seen by a camera translating along x, and a
     textured square on the wall (a poster) that stays still until ``mover_start``, then slides
-    DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines).
-    Returns K, frames, w2c poses, depths (the wall), GT masks."""
+    DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines). Before frame
+    ``appear`` there is no poster (bare wall). Returns K, frames, w2c poses, depths (the wall),
+    GT masks."""
     K = _K(W, H, FOCAL)
     wall = _texture(H, W, 1)
     patch = _texture(size, size, 2, scale=4)
@@ -175,9 +176,10 @@ def _scene(n, mover_start, speed_px, size=44):
         shift = FOCAL * tx / DEPTH  # the wall moves left by this many px
         dy = speed_px * max(0, t - mover_start)
         canvas = wall.copy()
-        canvas[30:30 + size, 50:50 + size] = patch
+        if t >= appear:
+            canvas[30:30 + size, 50:50 + size] = patch
         gt0 = np.zeros((H, W), np.float32)
-        gt0[30:30 + size, 50:50 + size] = 1
+        gt0[30:30 + size, 50:50 + size] = float(t >= appear)
         # the poster slides on the wall: shift its part of the canvas by dy first
         moved = _shift(canvas, 0, dy)
         pm = _shift(gt0, 0, dy) > 0.5
@@ -225,3 +227,14 @@ def test_masker_backfills_a_long_term_mover():
     assert np.mean(before) > 0.35, before
     m0 = _run(K, frames, poses, depths, backfill=False)
     assert np.mean([(m0.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]) < 0.2
+
+
+def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
+    """A poster that appears at frame 8 and slides at once: the backfill must not carry its mask
+    onto the bare wall of frames 0-7 (the carried region stops looking like the mover)."""
+    K, frames, poses, depths, gts = _scene(16, mover_start=8, speed_px=2.0, appear=8)
+    m = _run(K, frames, poses, depths)
+    box = np.zeros((H, W), bool)
+    box[30:74, 30:110] = True  # where the poster and its carried copies would be
+    assert max((m.masks[t] & box).mean() / box.mean() for t in range(0, 7)) < 0.1
+    assert np.mean([_iou(m.masks[t], gts[t]) for t in range(11, 16)]) > 0.4
