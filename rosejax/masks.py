@@ -71,6 +71,9 @@ TEXTURE_MIN_EIG: float = 2e-5
 #: the backfill stops where the carried pixels stop matching (median CIE Lab distance, OpenCV's
 #: 8-bit Lab) the pixels they were carried from
 BACKFILL_MAX_LAB_DISTANCE: float = 25.0
+#: ... or where the carried region's mean Lab colour drifted this far from the mover's at
+#: confirmation
+BACKFILL_MAX_MEAN_DRIFT: float = 12.0
 #: a new mover region must be this many times min_region to be carried back
 BACKFILL_MIN_REGIONS: int = 4
 #: box filter (px) of the grey images of the photometric test
@@ -638,6 +641,7 @@ class MotionMasker:
         max_backfill frames are done. -> {frame: its updated mask}."""
         changed = {}
         cur, f = region.astype(np.float32), t
+        look = self.lab[t][region].mean(0) if t in self.lab else None
         for _ in range(self.cfg.max_backfill):
             if f not in self.back_flows:
                 break
@@ -647,12 +651,15 @@ class MotionMasker:
             m = drop_small(cur >= 0.5, self.min_pixels)
             if not m.any() or f_prev not in self.masks:
                 break
-            # the object must still be there: each carried pixel must look like the pixel of the
-            # later frame it was carried from. A mover that appeared or walked in leaves the carried
-            # region on background that looked different before; a chair that stood still agrees
-            if f in self.lab and f_prev in self.lab and \
-                    carry_mismatch(self.lab[f_prev], self.lab[f], fw, m) > BACKFILL_MAX_LAB_DISTANCE:
-                break
+            # the object must still be there. Each carried pixel must look like the pixel of the later
+            # frame it was carried from (stops at the frame where a mover appeared), and the region
+            # must keep the mover's mean colour (stops where a mover that walked in has slid out of
+            # the carried region, which then lies on background); a chair that stood still passes both
+            if f_prev in self.lab:
+                if f in self.lab and carry_mismatch(self.lab[f_prev], self.lab[f], fw, m) > BACKFILL_MAX_LAB_DISTANCE:
+                    break
+                if look is not None and np.linalg.norm(self.lab[f_prev][m].mean(0) - look) > BACKFILL_MAX_MEAN_DRIFT:
+                    break
             old = self.masks[f_prev]
             if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass
                 self.masks[f_prev] = old | m
