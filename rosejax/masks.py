@@ -107,11 +107,11 @@ class MaskConfig:
     n_segments: int = 250
     #: a segment joins M_seg when this fraction of it carries motion evidence
     seg_fraction: float = 0.5
-    #: ... or when the mover track covers this fraction of it
+    #: a pixel stays in the mask while its carried track strength is at least this
     track_fraction: float = 0.5
     #: carry the previous mask along the flow (mover tracks) ...
     track: bool = True
-    #: ... losing this factor of strength per frame without fresh evidence (0.9: ~6 frames)
+    #: ... losing this factor of strength per frame without fresh evidence (0.8: ~3 frames)
     track_decay: float = 0.8
     #: ... except where the track saw fresh evidence in this many frames: a confirmed mover stays
     #: masked while the flow carries it (0: always fade)
