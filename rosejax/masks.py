@@ -19,8 +19,12 @@ For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus m
   floors get smooth, fb-consistent and wrong flow), minus background that I* saw as static
   (``reveal``: a mover hid it in the recent frames, so it is revealed, not moving), minus
   regions below ``min_region``;
-* ``M_seg`` (``segments='superpixel'``): SLIC segments in which ``seg_fraction`` of the
-  textured pixels carry evidence (:func:`segment_vote`); off by default (measured worse);
+* ``M_seg``, whole objects (``segments``): by default ``'graphcut'``: each mask component
+  seeds a GrabCut colour model of the object against its surroundings within ``seg_band_px``,
+  and the graph cut decides the object's extent (:func:`object_extent`: fills the patchy
+  flow evidence inside a mover and trims the halo that is coloured like the background);
+  ``'superpixel'``: SLIC segments in which ``seg_fraction`` of the textured pixels carry
+  evidence (:func:`segment_vote`; measured worse than none: superpixels straddle borders);
 * mover tracks: the previous mask's strength is carried along the flow t -> t-1 and fades by
   ``track_decay`` per frame without evidence, except where the track has had evidence in
   ``permanent_after`` frames: a confirmed mover stays masked (a chair put down is movable).
@@ -80,6 +84,18 @@ BACKFILL_MIN_REGIONS: int = 4
 PHOTO_BLUR: int = 5
 #: superpixels are computed at this fraction of the working size (SLIC is the costliest part)
 SEGMENT_SCALE: float = 0.5
+#: graph-cut M_seg: a mask component is closed by this many pixels (at 320 wide) before it
+#: seeds the foreground colour model (flow evidence on a mover is patchy)
+OBJECT_CLOSE_PX: int = 9
+#: ... components smaller than this many pixels (at the graph cut's scale) are kept as they are
+OBJECT_MIN_PIXELS: int = 64
+#: ... a cut that keeps less than this fraction of a closed component means that the colour
+#: models cannot tell it from its surroundings: a small component is then dropped (on
+#: teddy_walker_dev these are flow false alarms on the teddy: precision 0.70 -> 0.86 with the
+#: ideal map), a component of at least OBJECT_KEEP_AREA of the image is kept as it was (a large
+#: coherent region of motion evidence is a mover, if one coloured like its surroundings)
+OBJECT_MIN_KEPT: float = 0.5
+OBJECT_KEEP_AREA: float = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +118,17 @@ class MaskConfig:
     min_overlap: float = 0.6
     #: candidates at most this many frames back (DIS fails on very wide baselines)
     max_age: int = 60
-    #: superpixel segments ('superpixel') or none
-    segments: str = "none"
+    #: M_seg: 'graphcut' (object extent by a colour graph cut seeded by the mask), 'superpixel'
+    #: (SLIC segments that carry evidence) or 'none'
+    segments: str = "graphcut"
+    #: graphcut: the object may extend this far (pixels at 320 wide) beyond its mask component
+    seg_band_px: float = 30.0
+    #: graphcut: it runs at this fraction of the working size (cost ~ area)
+    seg_scale: float = 0.75
+    #: graphcut: GrabCut iterations
+    seg_iters: int = 1
+    #: superpixel: segments, and the fraction of a segment that must carry motion evidence
     n_segments: int = 250
-    #: a segment joins M_seg when this fraction of it carries motion evidence
     seg_fraction: float = 0.5
     #: a pixel stays in the mask while its carried track strength is at least this
     track_fraction: float = 0.5
@@ -148,7 +171,10 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(0.0 <= cfg.overlap_weight <= 1.0, "overlap_weight", "a number in [0, 1]")
     need(0.0 <= cfg.min_overlap <= 1.0, "min_overlap", "a number in [0, 1]")
     need(cfg.max_age >= 1, "max_age", "an integer >= 1")
-    need(cfg.segments in ("superpixel", "none"), "segments", "superpixel or none")
+    need(cfg.segments in ("graphcut", "superpixel", "none"), "segments", "graphcut, superpixel or none")
+    need(np.isfinite(cfg.seg_band_px) and 1.0 <= cfg.seg_band_px <= 200.0, "seg_band_px", "pixels in [1, 200]")
+    need(np.isfinite(cfg.seg_scale) and 0.1 <= cfg.seg_scale <= 1.0, "seg_scale", "a fraction in [0.1, 1]")
+    need(1 <= cfg.seg_iters <= 10, "seg_iters", "an integer in 1..10")
     need(8 <= cfg.n_segments <= 5000, "n_segments", "an integer in 8..5000")
     need(0.0 < cfg.seg_fraction <= 1.0, "seg_fraction", "a fraction in (0, 1]")
     need(0.0 < cfg.track_fraction <= 1.0, "track_fraction", "a fraction in (0, 1]")
@@ -389,6 +415,64 @@ def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     return keep[lab]
 
 
+def object_extent(rgb: np.ndarray, seeds: np.ndarray, band_px: float, scale: float = 1.0,
+                  iters: int = 1) -> np.ndarray:
+    """M_seg by graph cut: the whole objects that the mask components ``seeds`` (H, W) bool lie
+    on, (H, W) bool. Per component, at ``scale`` of the image: GrabCut with the closed, hole-filled
+    component as probable foreground, the ``band_px`` band around it as probable background and
+    everything beyond as background; the graph cut then takes the pixels whose colour fits the
+    component's model (filling the patches flow evidence missed inside a mover) and drops those
+    that fit the surroundings (the halo DIS smears onto them). The object cannot grow beyond the
+    band, so a false alarm grows by at most ``band_px``. Where the cut drops most of a component
+    (the colours cannot tell it from its surroundings), a small one is dropped and one of at least
+    OBJECT_KEEP_AREA is kept as it was."""
+    from scipy import ndimage
+
+    if not seeds.any():
+        return seeds
+    h, w = seeds.shape
+    sw, sh = max(8, int(round(w * scale))), max(8, int(round(h * scale)))
+    s = sw / w
+    img = cv2.cvtColor(cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2BGR)
+    sm = cv2.resize(seeds.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_AREA) > 0
+    px = w / REFERENCE_WIDTH * s
+    band = max(1, int(round(band_px * px)))
+    close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * max(1, int(round(OBJECT_CLOSE_PX * px / 2))) + 1,) * 2)
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1,) * 2)
+    out = np.zeros((sh, sw), bool)
+    big = OBJECT_KEEP_AREA * sw * sh
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(sm.astype(np.uint8), connectivity=8)
+    for i in range(1, n):
+        x, y, bw, bh, area = stats[i]
+        x0, y0, x1, y1 = max(0, x - band), max(0, y - band), min(sw, x + bw + band), min(sh, y + bh + band)
+        comp = lab[y0:y1, x0:x1] == i
+        if area < OBJECT_MIN_PIXELS:
+            out[y0:y1, x0:x1] |= comp
+            continue
+        core = ndimage.binary_fill_holes(cv2.morphologyEx(comp.astype(np.uint8), cv2.MORPH_CLOSE, close) > 0)
+        gc = np.full(comp.shape, cv2.GC_BGD, np.uint8)
+        gc[cv2.dilate(core.astype(np.uint8), grow) > 0] = cv2.GC_PR_BGD
+        gc[core] = cv2.GC_PR_FGD
+        if (gc == cv2.GC_BGD).sum() < OBJECT_MIN_PIXELS // 4:  # no surroundings to model: keep it
+            out[y0:y1, x0:x1] |= core
+            continue
+        cv2.setRNGSeed(0)  # GrabCut's k-means initialisation draws from OpenCV's global RNG
+        try:
+            cv2.grabCut(np.ascontiguousarray(img[y0:y1, x0:x1]), gc, None, np.zeros((1, 65)), np.zeros((1, 65)),
+                        iters, cv2.GC_INIT_WITH_MASK)
+        except cv2.error:  # degenerate colour model (e.g. a flat image): keep the component
+            out[y0:y1, x0:x1] |= core
+            continue
+        fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+        if area >= big and (fg & core).sum() < OBJECT_MIN_KEPT * core.sum():
+            fg = comp  # camouflaged, but too large to be a flow false alarm: keep the evidence
+        out[y0:y1, x0:x1] |= fg
+    out = ndimage.binary_fill_holes(out)
+    if s != 1.0:
+        out = cv2.resize(out.astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_LINEAR) > 127
+    return out
+
+
 def superpixels(rgb: np.ndarray, n_segments: int) -> tuple[np.ndarray, int]:
     """SLIC superpixels of an (H, W, 3) uint8 image at SEGMENT_SCALE, labels upsampled to
     (H, W) int32 (nearest). -> (labels, number of labels)."""
@@ -614,6 +698,11 @@ class MotionMasker:
         r = int(round(cfg.dilate_px * self.px))
         if r > 0 and mask.any():
             mask = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
+        if cfg.segments == "graphcut" and mask.any():
+            # whole objects; the track state above stays the evidence's, so the graph cut's
+            # growth is recomputed each frame and never compounds
+            mask = drop_small(object_extent(rgb, mask, cfg.seg_band_px, cfg.seg_scale, cfg.seg_iters),
+                              self.min_pixels)
         self.prev_strength, self.prev_count, self.prev_frame = strength, count, t
         changed: dict[int, np.ndarray] = {}
         if cfg.backfill:
