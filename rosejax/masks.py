@@ -63,6 +63,9 @@ REFERENCE_WIDTH: int = 320
 OVERLAP_SUBSAMPLE: int = 4
 #: correspondences handed to RANSAC per flow (speed; F has 7 degrees of freedom)
 F_MAX_POINTS: int = 500
+#: robust estimator of F for the masks: USAC_FAST kept the most inliers of OpenCV's estimators on
+#: teddy_walker_dev flows and takes ~40 % of MAGSAC's time (5 fits per frame)
+F_METHOD: int = cv2.USAC_FAST
 #: a flow correspondence enters the F fit only above this forward-backward confidence
 F_MIN_CONFIDENCE: float = 0.3
 #: a large rigid residual counts only where the flow's forward-backward error is below this
@@ -96,6 +99,10 @@ OBJECT_MIN_PIXELS: int = 64
 #: coherent region of motion evidence is a mover, if one coloured like its surroundings)
 OBJECT_MIN_KEPT: float = 0.5
 OBJECT_KEEP_AREA: float = 0.02
+#: ... and a cut that grows a component beyond this factor of its area is not trusted either (a
+#: patch of false evidence on a large static object would take all of it); teddy_walker_dev,
+#: pipeline inputs replayed: IoU 0.47 / 0.50 / 0.50 at 2 / 3 / unlimited
+OBJECT_MAX_GROWTH: float = 3.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +155,9 @@ class MaskConfig:
     #: ... and only where the frame's colour disagrees with the rigid warp of the reference by
     #: this many standard deviations of the grey image (kills the flow's halo around movers)
     photo_th: float = 0.3
+    #: ... but not where a static point whose inverse depth differs from the map's by at most
+    #: this fraction explains the flow (0: off)
+    depth_tolerance: float = 0.0
     #: drop local evidence on pixels that the long-term keyframe saw as static background
     reveal: bool = True
     #: evidence regions and mask components smaller than this fraction of the image are noise
@@ -178,6 +188,8 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(8 <= cfg.n_segments <= 5000, "n_segments", "an integer in 8..5000")
     need(0.0 < cfg.seg_fraction <= 1.0, "seg_fraction", "a fraction in (0, 1]")
     need(0.0 < cfg.track_fraction <= 1.0, "track_fraction", "a fraction in (0, 1]")
+    need(np.isfinite(cfg.depth_tolerance) and 0.0 <= cfg.depth_tolerance <= 10.0, "depth_tolerance",
+         "a fraction in [0, 10] (0: off)")
     need(0.0 <= cfg.min_region < 0.5, "min_region", "a fraction of the image in [0, 0.5)")
     need(0 <= cfg.dilate_px <= 32, "dilate_px", "an integer in 0..32")
     need(cfg.flow_preset in flowmod.PRESETS, "flow_preset", ", ".join(flowmod.PRESETS))
@@ -216,6 +228,68 @@ def rigid_residual(flow: Float[Array, "H W 2"], depth: Float[Array, "H W"], K: F
     target, z = transfer_pixels(uv, jnp.where(depth > 0, depth, 1.0), K, K, T_rt)
     err = jnp.linalg.norm(target - (uv + flow), axis=-1)
     return jnp.where((depth > 0) & (z > 0), err, jnp.inf)
+
+
+@jax.jit
+def depth_explained_residual(flow: Float[Array, "H W 2"], depth: Float[Array, "H W"], K: Float[Array, "3 3"],
+                             T_rt: Float[Array, "4 4"]) -> tuple[Float[Array, "H W"], Float[Array, "H W"]]:
+    """The rigid residual split along the epipolar line -> (along / parallax, across) per pixel.
+
+    A static point's landing spot in the reference moves along the epipolar line as its inverse
+    depth ρ changes: p'(ρ) = π(K R K⁻¹ p + ρ K t), with dp'/dρ = J. ``along / parallax`` is the
+    flow residual's component along J divided by |J|·ρ, the shift a 100 % change of inverse depth
+    causes: the relative inverse-depth error of the map that would explain the flow (a near
+    object with a poor monocular depth has a large residual but a small ratio; a mover walking
+    along the epipolar lines needs an impossible depth). ``across`` (px) is the rest, which no
+    depth explains. inf where the depth is unknown or there is no parallax."""
+    h, w = depth.shape
+    uv = pixel_grid(h, w, flow.dtype)
+    x = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], -1)
+    a = x @ (K @ T_rt[:3, :3] @ jnp.linalg.inv(K)).T  # (H, W, 3): the point at infinity
+    b = K @ T_rt[:3, 3]
+    rho = 1.0 / jnp.where(depth > 0, depth, 1.0)
+    X = a + rho[..., None] * b
+    z = X[..., 2]
+    zs = jnp.where(jnp.abs(z) > 1e-9, z, 1e-9)
+    p = X[..., :2] / zs[..., None]
+    J = (b[:2] - p * b[2]) / zs[..., None]
+    r = uv + flow - p
+    jj = jnp.sum(J * J, -1)
+    along = jnp.sum(r * J, -1) / jnp.sqrt(jnp.maximum(jj, 1e-18))
+    across = jnp.abs(r[..., 0] * J[..., 1] - r[..., 1] * J[..., 0]) / jnp.sqrt(jnp.maximum(jj, 1e-18))
+    parallax = jnp.sqrt(jj) * rho
+    ok = (depth > 0) & (z > 0) & (parallax > 1e-6)
+    return jnp.where(ok, jnp.abs(along) / jnp.maximum(parallax, 1e-6), jnp.inf), jnp.where(ok, across, jnp.inf)
+
+
+def depth_explained_residual_reference(flow, depth, K, T_rt, eps: float = 1e-4):
+    """Slow reference of :func:`depth_explained_residual`: per pixel, the landing spot at the
+    map's inverse depth and at a slightly different one (a numerical derivative along the line)."""
+    h, w = depth.shape
+    ratio, across = np.full((h, w), np.inf), np.full((h, w), np.inf)
+    Kinv = np.linalg.inv(K)
+    R, t = T_rt[:3, :3], T_rt[:3, 3]
+
+    def land(u, v, rho):
+        X = R @ (Kinv @ np.array([u, v, 1.0])) / rho + t
+        return (K @ (X / X[2]))[:2], X[2]
+
+    for v in range(h):
+        for u in range(w):
+            if depth[v, u] <= 0:
+                continue
+            rho = 1.0 / depth[v, u]
+            p, z = land(u, v, rho)
+            if z <= 0:
+                continue
+            J = (land(u, v, rho * (1 + eps))[0] - land(u, v, rho * (1 - eps))[0]) / (2 * eps * rho)
+            n = np.linalg.norm(J)
+            if n * rho <= 1e-6:
+                continue
+            r = np.array([u, v]) + flow[v, u] - p
+            ratio[v, u] = abs(r @ J) / n / (n * rho)
+            across[v, u] = abs(r[0] * J[1] - r[1] * J[0]) / n
+    return ratio, across
 
 
 @jax.jit
@@ -272,15 +346,21 @@ def smoothed_gray(rgb: np.ndarray) -> np.ndarray:
     return ((g - g.mean()) / max(float(g.std()), 1e-3)).astype(np.float32)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="split")
 def rigid_tests(flows: Float[Array, "R H W 2"], depth: Float[Array, "H W"], K: Float[Array, "3 3"],
-                T_rt: Float[Array, "R 4 4"], gray_t: Float[Array, "H W"], grays_r: Float[Array, "R H W"]):
-    """The rigid-flow residual, the rigid photometric residual and the rigid landing points of
-    I_t's pixels for R references at once -> ((R, H, W), (R, H, W), (R, H, W, 2))."""
+                T_rt: Float[Array, "R 4 4"], gray_t: Float[Array, "H W"], grays_r: Float[Array, "R H W"],
+                split: bool = True):
+    """The rigid-flow residual, the rigid photometric residual, the rigid landing points of I_t's
+    pixels and the residual split along / across the epipolar line
+    (:func:`depth_explained_residual`) for R references at once -> ((R, H, W), (R, H, W),
+    (R, H, W, 2), (R, H, W), (R, H, W)); the last two are None unless ``split``."""
     res = jax.vmap(rigid_residual, (0, None, None, 0))(flows, depth, K, T_rt)
     photo = jax.vmap(rigid_photometric_residual, (None, 0, None, None, 0))(gray_t, grays_r, depth, K, T_rt)
     tgt = jax.vmap(rigid_target, (None, None, 0))(depth, K, T_rt)
-    return res, photo, tgt
+    if not split:
+        return res, photo, tgt, None, None
+    ratio, across = jax.vmap(depth_explained_residual, (0, None, None, 0))(flows, depth, K, T_rt)
+    return res, photo, tgt, ratio, across
 
 
 def map_agrees(rgb: np.ndarray, map_rgb: np.ndarray, seen: np.ndarray, photo_th: float) -> np.ndarray:
@@ -396,12 +476,18 @@ def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next
                    region: np.ndarray) -> float:
     """Median CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between the pixels of ``region``
     in the earlier frame and the pixels of the later frame the flow sends them to."""
-    h, w = region.shape
-    grid = flowmod.pixel_grid(h, w) + flow_prev_to_next
-    a = cv2.blur(lab_prev.astype(np.float32), (3, 3))
-    b = cv2.remap(cv2.blur(lab_next.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
+    return float(np.median(carry_colour_distance(lab_next, lab_prev, flow_prev_to_next)[region]))
+
+
+def carry_colour_distance(lab_prev: np.ndarray, lab_t: np.ndarray, flow_to_prev: np.ndarray) -> np.ndarray:
+    """(H, W) CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between each pixel of frame t and
+    the pixel of the other frame ``prev`` its flow points to (where a carried mask comes from)."""
+    h, w = lab_t.shape[:2]
+    grid = flowmod.pixel_grid(h, w) + flow_to_prev
+    a = cv2.blur(lab_t.astype(np.float32), (3, 3))
+    b = cv2.remap(cv2.blur(lab_prev.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_REPLICATE)
-    return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
+    return np.linalg.norm(a - b, axis=-1)
 
 
 def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
@@ -466,6 +552,8 @@ def object_extent(rgb: np.ndarray, seeds: np.ndarray, band_px: float, scale: flo
         fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
         if area >= big and (fg & core).sum() < OBJECT_MIN_KEPT * core.sum():
             fg = comp  # camouflaged, but too large to be a flow false alarm: keep the evidence
+        elif fg.sum() > OBJECT_MAX_GROWTH * comp.sum():
+            fg = comp  # a patch of evidence on a larger object (a false alarm on the teddy) must not take all of it
         out[y0:y1, x0:x1] |= fg
     out = ndimage.binary_fill_holes(out)
     if s != 1.0:
@@ -588,7 +676,7 @@ class MotionMasker:
             fl = flowmod.flow_with_check(rgb, im, preset=cfg.flow_preset, dis=self.dis)
             try:
                 res = epipolar.estimate_fundamental(fl.flow, fl.confidence, min_confidence=F_MIN_CONFIDENCE,
-                                                    max_points=F_MAX_POINTS)
+                                                    max_points=F_MAX_POINTS, method=F_METHOD)
                 F, good = res.F, True
             except (InputError, cv2.error):  # no camera motion or no consistent flow: no evidence from it
                 F, good = np.eye(3), False
@@ -601,9 +689,10 @@ class MotionMasker:
         if cfg.rigid and depth is not None and (depth > 0).any():
             Kj = jnp.asarray(self.K, jnp.float32)
             T_rt = np.stack([w2c_r @ np.linalg.inv(w2c_t) for _, w2c_r in refs]).astype(np.float32)
-            res, photo, tgt = (np.asarray(x) for x in rigid_tests(
+            res, photo, tgt, ratio, across = (None if x is None else np.asarray(x) for x in rigid_tests(
                 jnp.asarray(np.stack([f.flow for f in flows])), jnp.asarray(depth, jnp.float32), Kj, jnp.asarray(T_rt),
-                jnp.asarray(smoothed_gray(rgb)), jnp.asarray(np.stack([smoothed_gray(im) for im, _ in refs]))))
+                jnp.asarray(smoothed_gray(rgb)), jnp.asarray(np.stack([smoothed_gray(im) for im, _ in refs])),
+                split=cfg.depth_tolerance > 0))
             seen = np.zeros((self.h, self.w), bool)
             for r, fl in enumerate(flows):
                 fin = np.isfinite(res[r]) & fl.valid
@@ -612,7 +701,12 @@ class MotionMasker:
                 # the static scene's residual (pose and depth errors) sets the scale
                 thr = max(cfg.rigid_px * self.px, cfg.rigid_factor * float(np.median(res[r][fin])))
                 consistent = fl.fb_error < np.maximum(flowmod.FB_THRESHOLD_PX, RIGID_FB_RATIO * res[r])
-                ev[r] |= np.isfinite(res[r]) & (res[r] >= thr) & consistent & (photo[r] >= cfg.photo_th)
+                moving = np.isfinite(res[r]) & (res[r] >= thr) & consistent & (photo[r] >= cfg.photo_th)
+                if cfg.depth_tolerance > 0:
+                    # a flow that a static point at a depth near the map's explains is the map's
+                    # depth error, not motion (a near object seen with a poor monocular depth)
+                    moving &= ~((ratio[r] <= cfg.depth_tolerance) & (across[r] < thr))
+                ev[r] |= moving
                 if r == 0 and has_global:
                     # background that a mover hid in the recent frames but the long-term keyframe saw:
                     # it agrees in colour with the rigid warp of I*, so it is revealed, not moving
@@ -668,17 +762,17 @@ class MotionMasker:
                     self.lab.pop(old, None)
         if cfg.backfill:
             self.lab[t] = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
-            if cfg.track and self.prev_strength is not None and self.prev_frame == f_prev:
-                carried = carry(self.prev_strength, fl.flow)
-                count = carry(self.prev_count, fl.flow)
-                # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
-                # down is still movable
-                permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
-                if map_rgb is not None and depth is not None:
-                    # ... unless the static map agrees with what is seen there (a false alarm that
-                    # got confirmed must not stay forever)
-                    permanent &= ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
-                carried = np.where(permanent, carried, carried * cfg.track_decay)
+        if cfg.track and prev_idx is not None and self.prev_strength is not None and self.prev_frame == f_prev:
+            carried = carry(self.prev_strength, fl.flow)
+            count = carry(self.prev_count, fl.flow)
+            # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
+            # down is still movable
+            permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
+            if map_rgb is not None and depth is not None:
+                # ... unless the static map agrees with what is seen there (a false alarm that
+                # got confirmed must not stay forever)
+                permanent &= ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
+            carried = np.where(permanent, carried, carried * cfg.track_decay)
 
         n_seg = 0
         if cfg.segments == "superpixel":
@@ -698,9 +792,11 @@ class MotionMasker:
         r = int(round(cfg.dilate_px * self.px))
         if r > 0 and mask.any():
             mask = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
+        evidence_mask = mask
         if cfg.segments == "graphcut" and mask.any():
-            # whole objects; the track state above stays the evidence's, so the graph cut's
-            # growth is recomputed each frame and never compounds
+            # whole objects; the track state above and the backfill below stay the evidence's, so
+            # the graph cut's growth is recomputed each frame and never compounds (measured on
+            # the static teddy: a grown false alarm carried back through 30 frames took the teddy)
             mask = drop_small(object_extent(rgb, mask, cfg.seg_band_px, cfg.seg_scale, cfg.seg_iters),
                               self.min_pixels)
         self.prev_strength, self.prev_count, self.prev_frame = strength, count, t
@@ -712,9 +808,10 @@ class MotionMasker:
             if cfg.permanent_after > 0:
                 th = cfg.permanent_after - 0.5
                 born = (count >= th) & (count_before < th)
-                new = components_touching(mask, born) & ~components_touching(mask, count_before >= th)
+                new = (components_touching(evidence_mask, born)
+                       & ~components_touching(evidence_mask, count_before >= th))
             else:
-                new = new_regions(fresh & mask, carried >= 0.5, BACKFILL_MIN_REGIONS * self.min_pixels)
+                new = new_regions(fresh & evidence_mask, carried >= 0.5, BACKFILL_MIN_REGIONS * self.min_pixels)
             if new.any():
                 changed = self.backfill(t, new)
         self.recent = (self.recent + [(t, rgb, np.asarray(w2c_t, np.float64))])[-max(cfg.window, 1):]

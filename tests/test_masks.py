@@ -65,6 +65,37 @@ def test_rigid_residuals_match_reference():
     np.testing.assert_allclose(pho[fin], ref_p[fin], atol=1e-4)
 
 
+def test_depth_explained_residual_matches_reference_and_known_answer():
+    from scipy.spatial.transform import Rotation
+
+    h, w = 6, 7
+    K = np.array([[50.0, 0, 3], [0, 50.0, 2.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.02, -0.03, 0.01]).as_matrix()
+    T[:3, 3] = [0.1, -0.05, 0.03]
+    depth = RNG.uniform(1, 3, (h, w))
+    depth[0, 0] = 0
+    flow = RNG.normal(scale=2.0, size=(h, w, 2))
+    j = lambda x: jnp.asarray(x, jnp.float32)
+    with jax.disable_jit():
+        ratio, across = (np.asarray(x) for x in masks.depth_explained_residual(j(flow), j(depth), j(K), j(T)))
+    r_ref, a_ref = masks.depth_explained_residual_reference(flow, depth, K, T)
+    fin = np.isfinite(r_ref)
+    assert np.array_equal(fin, np.isfinite(ratio)) and not fin[0, 0]
+    np.testing.assert_allclose(ratio[fin], r_ref[fin], rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(across[fin], a_ref[fin], rtol=1e-3, atol=1e-4)
+    # sideways translation: a static point at depth d' seen through the map's depth d lands on
+    # the epipolar line (across 0) at |1/d' - 1/d| / (1/d) of its parallax
+    T = np.eye(4)
+    T[0, 3] = 0.2
+    d_true = np.full((h, w), 1.5)
+    flow = np.zeros((h, w, 2))
+    flow[..., 0] = 50.0 * 0.2 / d_true
+    ratio, across = (np.asarray(x) for x in masks.depth_explained_residual(j(flow), j(np.full((h, w), 2.0)), j(K), j(T)))
+    np.testing.assert_allclose(ratio, abs(1 / 1.5 - 1 / 2.0) / (1 / 2.0), rtol=1e-4)
+    np.testing.assert_allclose(across, 0.0, atol=1e-4)
+
+
 def test_rigid_residual_is_zero_for_the_rigid_flow():
     h, w = 6, 8
     K = _K(w, h, 6.0)
@@ -120,6 +151,41 @@ def test_host_helpers():
     tracked[11, 11] = True
     new = masks.new_regions(m, tracked, 4)
     assert new[2, 2] and not new[12, 12]
+
+
+def test_object_extent_fills_a_mover_and_trims_its_halo():
+    """M_seg by graph cut on a grey textured background with a red/purple checkered object (its
+    inner edges weaker than its border, as GrabCut assumes): seeds
+    that cover part of the object with holes, plus a halo strip on the background, become the
+    whole object and nothing else. A small seed on plain background (a flow false alarm) is
+    dropped; a large one that the colours cannot separate is kept as it was."""
+    h, w = 120, 160
+    rng = np.random.default_rng(3)
+    grey = (110 + 40 * rng.random((h, w))).astype(np.uint8)
+    img = np.repeat(grey[..., None], 3, axis=2)
+    obj = np.zeros((h, w), bool)
+    obj[30:90, 50:90] = True
+    yy, xx = np.mgrid[0:h, 0:w]
+    checker = ((yy // 6 + xx // 6) % 2).astype(bool)
+    img[obj & checker] = (200, 30, 40)
+    img[obj & ~checker] = (150, 30, 100)
+    img = np.clip(img.astype(int) + rng.integers(-20, 21, img.shape), 0, 255).astype(np.uint8)
+    seeds = np.zeros((h, w), bool)
+    seeds[30:90, 50:80] = True
+    seeds &= rng.random((h, w)) > 0.3  # patchy evidence
+    seeds[30:90, 90:96] = True  # halo on the background
+    out = masks.object_extent(img, seeds, band_px=30.0, scale=1.0)
+    assert _iou(out, obj) > 0.9
+    assert (out & ~obj).sum() < 0.05 * obj.sum()
+    small = np.zeros((h, w), bool)
+    small[5:17, 120:132] = True  # 144 px < 2 % of the image, on the background
+    assert not masks.object_extent(img, small, band_px=30.0, scale=1.0).any()
+    large = np.zeros((h, w), bool)
+    large[70:110, 110:150] = True  # camouflaged (grey on grey) but large: kept
+    assert _iou(masks.object_extent(img, large, band_px=30.0, scale=1.0), large) > 0.95
+    assert not masks.object_extent(img, np.zeros((h, w), bool), 30.0).any()
+    # at a reduced scale the same object comes back at full size
+    assert _iou(masks.object_extent(img, seeds, band_px=30.0, scale=0.5), obj) > 0.85
 
 
 def test_anchored_in_mask():

@@ -41,10 +41,14 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   rigid_px: 2.0           # residual threshold: max(rigid_px, rigid_factor x median residual)
   rigid_factor: 3.0
   photo_th: 0.3           # ... and its colour disagrees with the rigid warp by this many grey std
+  depth_tolerance: 0.0    # > 0: ... and no static point within this inverse-depth fraction of the map's explains it (measured worse: off)
   reveal: true            # pixels the long-term keyframe saw as static background are not motion
-  segments: none          # M_seg: superpixel (SLIC segments with enough evidence) or none; measured: none is better (README)
-  n_segments: 250
-  seg_fraction: 0.5       # a segment is dynamic when this fraction of its textured pixels has evidence
+  segments: graphcut      # M_seg: graphcut (whole objects by a colour graph cut seeded by the mask), superpixel or none
+  seg_band_px: 30.0       # graphcut: an object extends at most this far beyond its mask component
+  seg_scale: 0.75         # graphcut: at this fraction of the working size
+  seg_iters: 1            # graphcut: GrabCut iterations
+  n_segments: 250         # superpixel: SLIC segments ...
+  seg_fraction: 0.5       # ... dynamic when this fraction of their textured pixels has evidence
   track: true             # carry the mask along the flow (a mover that stops stays masked)
   track_fraction: 0.5
   track_decay: 0.8

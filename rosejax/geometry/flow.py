@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -79,10 +81,18 @@ def dense_flow(image0: np.ndarray, image1: np.ndarray, preset: str = DEFAULT_PRE
     return dis.calc(g0, g1, None).astype(np.float32)
 
 
-def pixel_grid(height: int, width: int) -> np.ndarray:
-    """(H, W, 2) float32 pixel-centre coordinates (u, v) = (column, row)."""
+@functools.lru_cache(maxsize=8)
+def _grid(height: int, width: int) -> np.ndarray:
     v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-    return np.stack([u, v], axis=-1)
+    g = np.stack([u, v], axis=-1)
+    g.flags.writeable = False
+    return g
+
+
+def pixel_grid(height: int, width: int) -> np.ndarray:
+    """(H, W, 2) float32 pixel-centre coordinates (u, v) = (column, row); read-only, cached (the
+    masks and the frontend ask for it several times per frame)."""
+    return _grid(int(height), int(width))
 
 
 def sample_bilinear(field: np.ndarray, coords: np.ndarray) -> np.ndarray:
@@ -98,8 +108,8 @@ def fb_error(flow_fw: np.ndarray, flow_bw: np.ndarray) -> np.ndarray:
     """
     h, w = flow_fw.shape[:2]
     target = pixel_grid(h, w) + flow_fw  # (H, W, 2)
-    back = sample_bilinear(flow_bw, target)  # (H, W, 2)
-    err = np.linalg.norm(flow_fw + back, axis=-1).astype(np.float32)
+    back = sample_bilinear(flow_bw, target) + flow_fw  # (H, W, 2)
+    err = cv2.magnitude(np.ascontiguousarray(back[..., 0]), np.ascontiguousarray(back[..., 1]))
     inside = ((target[..., 0] >= -0.5) & (target[..., 0] <= w - 0.5)
               & (target[..., 1] >= -0.5) & (target[..., 1] <= h - 0.5))
     return np.where(inside, err, np.float32(np.inf))
