@@ -768,6 +768,11 @@ class MotionMasker:
             # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
             # down is still movable
             permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
+            # ... where the flow that carried it is forward-backward consistent: on the background
+            # a mover has just uncovered the flow is not, and a permanent track carried there stays
+            # behind on static pixels (measured on M3DGR: boxes and floor behind the walking
+            # person; masked share 5.2 % -> 4.4 %, teddy_walker_dev IoU 0.50 -> 0.49, replayed)
+            permanent &= fl.valid
             if map_rgb is not None and depth is not None:
                 # ... unless the static map agrees with what is seen there (a false alarm that
                 # got confirmed must not stay forever)

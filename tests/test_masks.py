@@ -206,6 +206,9 @@ def test_config_validation():
         masks.validate_mask_config(masks.MaskConfig(e_th_px=-1.0))
     with pytest.raises(InputError, match="masks.segments"):
         masks.validate_mask_config(masks.MaskConfig(segments="sam"))
+    for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan"))):
+        with pytest.raises(InputError, match=f"masks.{key}"):
+            masks.validate_mask_config(masks.MaskConfig(**{key: bad}))
 
 
 # --- the masker on a small scene -----------------------------------------------------------------

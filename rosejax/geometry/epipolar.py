@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from rosejax.errors import InputError
+from rosejax.geometry.warp import apply3
 
 #: grid step (px at 640 wide) between sampled correspondences: ~4800 points, plenty for RANSAC
 #: and cheap for the 1D focal search; scaled with the image width
@@ -153,8 +154,8 @@ def sampson_distance(F: Float[Array, "3 3"], pts1: Float[Array, "... 2"],
     """
     x1 = _homogeneous(pts1)  # (..., 3)
     x2 = _homogeneous(pts2)  # (..., 3)
-    fx1 = jnp.einsum("ij,...j->...i", F, x1)  # (..., 3) epipolar lines in image 2
-    ftx2 = jnp.einsum("ji,...j->...i", F, x2)  # (..., 3) epipolar lines in image 1
+    fx1 = apply3(F, x1)  # (..., 3) epipolar lines in image 2
+    ftx2 = apply3(F.T, x2)  # (..., 3) epipolar lines in image 1
     num = jnp.square(jnp.sum(x2 * fx1, axis=-1))
     den = (jnp.square(fx1[..., 0]) + jnp.square(fx1[..., 1])
            + jnp.square(ftx2[..., 0]) + jnp.square(ftx2[..., 1]))

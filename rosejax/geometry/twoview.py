@@ -61,7 +61,7 @@ from jaxtyping import Array, Bool, Float
 
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar, flow as flowmod
-from rosejax.geometry.warp import backproject, pixel_grid
+from rosejax.geometry.warp import apply3, backproject, pixel_grid
 
 # --- focal search ----------------------------------------------------------------------------
 #: focal search range as multiples of the image width: 0.3 W (~117 deg horizontal field of view)
@@ -1008,7 +1008,7 @@ def triangulate_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: F
     ray0 = backproject(uv0, jnp.ones((h, w), flow.dtype), K0)  # (H, W, 3), z = 1
     n1 = backproject(uv0 + flow, jnp.ones((h, w), flow.dtype), K1)  # (H, W, 3) (x1, y1, 1)
     R, t = T_10[:3, :3], T_10[:3, 3]
-    a = jnp.einsum("ij,hwj->hwi", R, ray0)  # (H, W, 3) ray direction in view 1
+    a = apply3(R, ray0)  # (H, W, 3) ray direction in view 1
     A = jnp.stack([a[..., 0] - n1[..., 0] * a[..., 2], a[..., 1] - n1[..., 1] * a[..., 2]], -1)
     B = jnp.stack([n1[..., 0] * t[2] - t[0], n1[..., 1] * t[2] - t[1]], -1)
     den = jnp.sum(A * A, axis=-1)

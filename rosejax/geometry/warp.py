@@ -52,19 +52,25 @@ def backproject(uv: Float[Array, "... 2"], depth: Float[Array, "..."],
     return jnp.stack([x * depth, y * depth, depth], axis=-1)
 
 
+def apply3(M: Float[Array, "3 3"], x: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """M @ x for every (..., 3) vector, written out per component: XLA's CPU dot for a 3-long
+    contraction over a dense image is ~5x slower than these fused multiply-adds (measured)."""
+    return jnp.stack([x[..., 0] * M[i, 0] + x[..., 1] * M[i, 1] + x[..., 2] * M[i, 2] for i in range(3)], axis=-1)
+
+
 def project(points: Float[Array, "... 3"], K: Float[Array, "3 3"]
             ) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
     """Camera-frame points -> (pixel coordinates (u, v), depth z). z <= MIN_DEPTH projects
     with z clamped (finite, differentiable); callers mask those points with their z."""
     z = points[..., 2]
     zs = jnp.maximum(z, MIN_DEPTH)
-    p = jnp.einsum("ij,...j->...i", K, points / zs[..., None])
+    p = apply3(K, points / zs[..., None])
     return p[..., :2], z
 
 
 def transform(T: Float[Array, "4 4"], points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     """Apply a rigid (4, 4) transform to (..., 3) points."""
-    return jnp.einsum("ij,...j->...i", T[:3, :3], points) + T[:3, 3]
+    return apply3(T[:3, :3], points) + T[:3, 3]
 
 
 def transfer_pixels(uv_i: Float[Array, "... 2"], depth_i: Float[Array, "..."],
