@@ -81,6 +81,8 @@ BACKFILL_MAX_LAB_DISTANCE: float = 25.0
 #: ... or where the carried region's mean Lab colour drifted this far from the mover's at
 #: confirmation
 BACKFILL_MAX_MEAN_DRIFT: float = 12.0
+#: a confirmed track stays permanent within this many pixels (at 320 wide) of fb-consistent flow
+TRACK_VALID_PX: float = 2.0
 #: a new mover region must be this many times min_region to be carried back
 BACKFILL_MIN_REGIONS: int = 4
 #: box filter (px) of the grey images of the photometric test
@@ -768,11 +770,13 @@ class MotionMasker:
             # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
             # down is still movable
             permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
-            # ... where the flow that carried it is forward-backward consistent: on the background
-            # a mover has just uncovered the flow is not, and a permanent track carried there stays
-            # behind on static pixels (measured on M3DGR: boxes and floor behind the walking
-            # person; masked share 5.2 % -> 4.4 %, teddy_walker_dev IoU 0.50 -> 0.49, replayed)
-            permanent &= fl.valid
+            # ... near flow that is forward-backward consistent: on the background a mover has just
+            # uncovered it is not, and a permanent track carried there would stay behind on static
+            # pixels (M3DGR: boxes and floor behind the walking person). Measured, masked share on
+            # M3DGR / ideal-map IoU on teddy_walker_dev: 5.2 % / 0.74 without this, 4.4 % / 0.64
+            # on consistent pixels only, 4.7 % / 0.72 within TRACK_VALID_PX of them
+            r = max(1, int(round(TRACK_VALID_PX * self.px)))
+            permanent &= cv2.dilate(fl.valid.astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8)) > 0
             if map_rgb is not None and depth is not None:
                 # ... unless the static map agrees with what is seen there (a false alarm that
                 # got confirmed must not stay forever)
