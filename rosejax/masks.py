@@ -513,7 +513,8 @@ def object_extent(rgb: np.ndarray, seeds: np.ndarray, band_px: float, scale: flo
     that fit the surroundings (the halo DIS smears onto them). The object cannot grow beyond the
     band, so a false alarm grows by at most ``band_px``. Where the cut drops most of a component
     (the colours cannot tell it from its surroundings), a small one is dropped and one of at least
-    OBJECT_KEEP_AREA is kept as it was."""
+    OBJECT_KEEP_AREA is kept as it was; a cut that grows a component beyond OBJECT_MAX_GROWTH times
+    its area keeps the component as it was."""
     from scipy import ndimage
 
     if not seeds.any():
