@@ -281,6 +281,10 @@ def test_masker_finds_a_mover_and_spares_the_static_wall():
     assert np.mean(ious) > 0.6, ious
     false_pos = np.mean([(m.masks[t] & ~gts[t]).mean() for t in range(6, 14)])
     assert false_pos < 0.05
+    # the depth-explained veto keeps a mover that slides across the epipolar lines (no depth
+    # explains its flow)
+    tol = _run(K, frames, poses, depths, depth_tolerance=1.0)
+    assert np.mean([_iou(tol.masks[t], gts[t]) for t in range(6, 14)]) > 0.6
     # with every cue off nothing is masked
     off = _run(K, frames, poses, depths, enabled=False)
     assert not any(v.any() for v in off.masks.values())
