@@ -55,7 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
 from rosejax.geometry import flow as flowmod
-from rosejax.geometry.warp import overlap_ratio, pixel_grid, transfer_pixels
+from rosejax.geometry.warp import apply3, overlap_ratio, pixel_grid, transfer_pixels
 
 #: pixel quantities below are for a 320-pixel-wide image and scale with the working width
 REFERENCE_WIDTH: int = 320
@@ -247,7 +247,7 @@ def depth_explained_residual(flow: Float[Array, "H W 2"], depth: Float[Array, "H
     h, w = depth.shape
     uv = pixel_grid(h, w, flow.dtype)
     x = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], -1)
-    a = x @ (K @ T_rt[:3, :3] @ jnp.linalg.inv(K)).T  # (H, W, 3): the point at infinity
+    a = apply3(K @ T_rt[:3, :3] @ jnp.linalg.inv(K), x)  # (H, W, 3): the point at infinity
     b = K @ T_rt[:3, 3]
     rho = 1.0 / jnp.where(depth > 0, depth, 1.0)
     X = a + rho[..., None] * b
@@ -478,18 +478,12 @@ def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next
                    region: np.ndarray) -> float:
     """Median CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between the pixels of ``region``
     in the earlier frame and the pixels of the later frame the flow sends them to."""
-    return float(np.median(carry_colour_distance(lab_next, lab_prev, flow_prev_to_next)[region]))
-
-
-def carry_colour_distance(lab_prev: np.ndarray, lab_t: np.ndarray, flow_to_prev: np.ndarray) -> np.ndarray:
-    """(H, W) CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between each pixel of frame t and
-    the pixel of the other frame ``prev`` its flow points to (where a carried mask comes from)."""
-    h, w = lab_t.shape[:2]
-    grid = flowmod.pixel_grid(h, w) + flow_to_prev
-    a = cv2.blur(lab_t.astype(np.float32), (3, 3))
-    b = cv2.remap(cv2.blur(lab_prev.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
+    h, w = region.shape
+    grid = flowmod.pixel_grid(h, w) + flow_prev_to_next
+    a = cv2.blur(lab_prev.astype(np.float32), (3, 3))
+    b = cv2.remap(cv2.blur(lab_next.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_REPLICATE)
-    return np.linalg.norm(a - b, axis=-1)
+    return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
 
 
 def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
@@ -625,7 +619,7 @@ class MotionMasker:
         self.prev_count: np.ndarray | None = None
         self.prev_frame: int | None = None
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
-        self.back_flows: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        self.back_flows: dict[int, tuple[int, np.ndarray]] = {}
         self.masks: dict[int, np.ndarray] = {}
         #: frame -> its CIE Lab image (uint8), for the backfill's appearance check
         self.lab: dict[int, np.ndarray] = {}
