@@ -35,7 +35,7 @@ from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_m
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
-from rosejax.state import GaussianPool, grow, init_state
+from rosejax.state import GaussianPool, grow, init_state, without_features
 from rosejax.tracking import TrackingConfig, pyramid_targets
 from rosejax.types import Camera
 
@@ -127,6 +127,10 @@ def validate_config(cfg: dict) -> None:
     need(cfg["mapping"]["iters"] >= 0 and cfg["mapping"]["init_iters"] >= 0, "mapping.iters", "iterations >= 0")
     need(1 <= cfg["mapping"]["seed_stride"] <= 64, "mapping.seed_stride", "an integer in 1..64")
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
+    need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
+         "refine.remask_rounds", "an integer in 0..10")
+    need(isinstance(cfg["refine"]["remask_iters"], int) and cfg["refine"]["remask_iters"] >= 0,
+         "refine.remask_iters", "iterations >= 0")
     need(cfg["init"]["calib_frames"] >= 2, "init.calib_frames", "an integer >= 2")
     for key in ("lr_rotation", "lr_translation", "lr_exposure"):
         v = cfg["tracking"][key]
@@ -289,10 +293,36 @@ class Stepper:
 def _map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
     """Depth of the map's surface at a pose (0 where it is transparent, alpha <= 0.5) and its
     colour (uint8-range float, 0 where transparent)."""
-    out = render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=capacity)
+    out = render_with_capacity(without_features(pool.renderable(w2c, camera)), w2c, camera, capacity=capacity)
     d = out.depth / jnp.maximum(out.alpha, 1e-6)
     seen = (out.alpha > 0.5) & jnp.isfinite(d)
     return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0)
+
+
+def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPool, camera: Camera,
+                    mcfg: MaskConfig) -> dict[int, np.ndarray]:
+    """Motion masks recomputed, in frame order, by a fresh masker against the (refined) map
+    rendered at the final poses ``c2w`` (N, 4, 4): its depth and colour drive the rigid-flow test,
+    the long-term keyframes (``keyframes``) carry the rendered depth. The online masks were made
+    against the map as it was at tracking time, with walker remnants and unfitted background;
+    on teddy_walker_dev one such pass lifted the mean IoU from 0.41 to 0.68 (see README).
+    ``rgb_of(t)``: frame t at the working size (None: unreadable, skipped). -> {frame: mask}."""
+    masker = MotionMasker(np.asarray(camera.K, np.float64), (camera.width, camera.height), mcfg)
+    kf = set(int(k) for k in keyframes)
+    poses = [jnp.asarray(_invert(c2w[t]), jnp.float32) for t in frames]
+    cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, camera), T, camera)) for T in poses[:: 10]))
+    for t, w2c in zip(frames, poses):
+        rgb = rgb_of(t)
+        if rgb is None:
+            continue
+        while bool(required_capacity(pool.renderable(w2c, camera), w2c, camera) > cap):
+            cap *= 2
+        d, c = (np.asarray(x) for x in _map_view(pool, w2c, camera, cap))
+        w2c_np = np.asarray(w2c, np.float64)
+        masker(t, rgb, w2c_np, d, c.astype(np.uint8))
+        if t in kf:
+            masker.add_keyframe(t, rgb, d, w2c_np)
+    return dict(masker.masks)
 
 
 def _semantic_model(seq: Sequence, cfg: dict, cache: FrameCache, first: int, log):
@@ -666,25 +696,57 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 f"{n_obs} keyframe observations, rms {rms:.2f} px, focal {float(camera.fx):.2f} -> {K_ba[0, 0]:.2f} px "
                 f"({timings['ba']:.1f} s)")
 
-    if cfg["refine"]["iters"] > 0:
-        t0 = time.perf_counter()
+    def refine(pool, kf_c2w, cam, iters, seed):
         views = Views(rgb=jnp.asarray(np.stack([k[0] for k in kf_store])),
                       depth=jnp.asarray(np.stack([k[1] for k in kf_store])),
                       confidence=jnp.asarray(np.stack([k[2] for k in kf_store])),
                       static=jnp.asarray(np.stack([k[3] for k in kf_store])),
                       w2c=jnp.asarray(np.stack([_invert(c) for c in kf_c2w]), jnp.float32))
-        f_before = float(cam_final.fx)
-        pool, w2c_ref, cam_final, _, _ = refine_global(pool, cam_final, views, int(cfg["refine"]["iters"]),
-                                                       depth_scale, dataclasses.replace(rparams, step=stepper.params),
-                                                       log=log)
+        pool, w2c_ref, cam, _, _ = refine_global(pool, cam, views, iters, depth_scale,
+                                                 dataclasses.replace(rparams, step=stepper.params), seed=seed, log=log)
         if rparams.refine_poses:
-            new_kf_c2w = np.stack([_invert(T) for T in w2c_ref])
-            reanchor(new_kf_c2w)
-            kf_c2w = new_kf_c2w
+            kf_c2w = np.stack([_invert(T) for T in w2c_ref])
+            reanchor(kf_c2w)
+        return pool, kf_c2w, cam
+
+    if cfg["refine"]["iters"] > 0:
+        t0 = time.perf_counter()
+        f_before = float(cam_final.fx)
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0)
         timings["refine"] = time.perf_counter() - t0
         log(f"global refinement: {cfg['refine']['iters']} iterations over {len(keyframes)} keyframes (poses "
             f"{'on' if rparams.refine_poses else 'off'}, focal {f_before:.2f} -> {float(cam_final.fx):.2f} px, "
             f"{timings['refine']:.1f} s)")
+
+    # --- offline mask rounds: masks again against the refined map at the final poses, Gaussians
+    # their keyframe seeded inside the new masks removed, the map refined with the new masks
+    masks_out = dict(masker.masks)
+    rounds = int(cfg["refine"]["remask_rounds"]) if mcfg.enabled and cfg["refine"]["iters"] > 0 else 0
+    timings["remask"] = 0.0
+    for r in range(rounds):
+        t0 = time.perf_counter()
+        tracked = [int(t) for t in np.flatnonzero(ok)]
+        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final, mcfg)
+        K_f = jnp.asarray(np.asarray(cam_final.K), jnp.float32)
+        active = pool.active
+        for s_, (k, c) in enumerate(zip(keyframes, kf_c2w)):
+            if k not in new:
+                continue
+            static = (~new[k]).astype(np.float32)
+            kf_store[s_][2] = kf_store[s_][2] * static  # a mover's pseudo-depth is meaningless
+            kf_store[s_][3] = static
+            active = active & ~anchored_in_mask(pool.gaussians.means, pool.anchor, jnp.int32(k),
+                                                jnp.asarray(_invert(c), jnp.float32), K_f, jnp.asarray(new[k]))
+        removed = int(jnp.sum(pool.active) - jnp.sum(active))
+        pool = pool.with_active(active)
+        masks_out.update(new)
+        t1 = time.perf_counter()
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["remask_iters"]), r + 1)
+        timings["remask"] += time.perf_counter() - t0
+        log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "
+            f"(mean dynamic {np.mean([m.mean() for m in new.values()]):.1%}), {removed} Gaussians seeded inside "
+            f"the new masks removed, {cfg['refine']['remask_iters']} refinement iterations "
+            f"({t1 - t0:.1f} + {time.perf_counter() - t1:.1f} s)")
 
     # final renders at the keyframes (mesh)
     cap = capacity_for(max(int(required_capacity(pool.renderable(T, cam_final), T, cam_final))
@@ -703,5 +765,5 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     return RunResult(sequence=seq, camera=cam_final, trajectory=traj, frame_ok=ok, keyframes=keyframes, pool=pool,
                      kf_depths=np.stack(kf_depths), kf_c2w=kf_c2w, mode=mode, focal_source=focal_source,
                      timings=timings, capacity=stepper.params.capacity, failures=failures, frame_ms=frame_ms,
-                     masks=dict(masker.masks), mask_log=mask_log, semantics=semantics,
+                     masks=masks_out, mask_log=mask_log, semantics=semantics,
                      feature_provider=provider.name if provider is not None else "off")

@@ -23,7 +23,7 @@ from rosejax.lie import se3_exp
 from rosejax.losses import weighted_l1
 from rosejax.render import render_with_capacity
 from rosejax.slam import StepParams
-from rosejax.state import GaussianPool, renderable
+from rosejax.state import GaussianPool, renderable, without_features
 from rosejax.types import Camera, Gaussians
 
 
@@ -61,7 +61,8 @@ def camera_of(camera: Camera, log_focal) -> Camera:
 def _loss(gaussians, xi, log_focal, active, camera, views: Views, k, capacity, w_depth):
     w2c = se3_exp(xi[k]) @ views.w2c[k]
     cam = camera_of(camera, log_focal)
-    out = render_with_capacity(renderable(gaussians, active, w2c, cam), w2c, cam, capacity=capacity)
+    g = without_features(renderable(gaussians, active, w2c, cam))  # no feature term here
+    out = render_with_capacity(g, w2c, cam, capacity=capacity)
     st = views.static[k]
     l_color = weighted_l1(out.color, views.rgb[k], st)
     d = views.depth[k]

@@ -73,6 +73,7 @@ from rosejax.state import (
     _insert,
     push_keyframe,
     renderable,
+    without_features,
 )
 from rosejax.tracking import Targets, TrackingConfig, track_level
 from rosejax.types import Camera, Gaussians
@@ -359,7 +360,9 @@ def _keyframe_update(state: SlamState, inputs: StepInputs, w2c, params: StepPara
     slot_t = state.keyframes.head
     ring = push_keyframe(state.keyframes, inputs.rgb, inputs.depth, inputs.confidence, mask, w2c,
                          inputs.timestamp, inputs.frame_id, inputs.features)
-    out = render_with_capacity(state.pool.renderable(w2c, state.camera), w2c, state.camera, capacity=params.capacity)
+    # spawning and the occlusion transfer read alpha and depth only
+    out = render_with_capacity(without_features(state.pool.renderable(w2c, state.camera)), w2c, state.camera,
+                               capacity=params.capacity)
     pool, n_new, ovf1 = spawn(state.pool, state.camera, w2c, inputs.rgb, inputs.depth, inputs.confidence,
                               inputs.static, params, inputs.frame_id, features=inputs.features, render=out)
     n_occ = jnp.int32(0)

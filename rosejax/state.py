@@ -60,6 +60,13 @@ def renderable(g: Gaussians, active, w2c=None, camera: Camera | None = None) -> 
     return eqx.tree_at(lambda x: x.opacity_logits, g, logits)
 
 
+def without_features(g: Gaussians) -> Gaussians:
+    """``g`` with zero-width features, for renders that need no semantic channel: the compositor's
+    cost grows with the channels it blends (20 -> 4 halved a forward + backward pass at 35k
+    Gaussians, 320x240). Colour, depth and alpha are unchanged."""
+    return eqx.tree_at(lambda x: x.features, g, g.features[:, :0])
+
+
 def in_frustum(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], camera: Camera) -> Bool[Array, " M"]:
     """Centres in front of the camera and within FRUSTUM_MARGIN x the half field of view."""
     p = means @ w2c[:3, :3].T + w2c[:3, 3]

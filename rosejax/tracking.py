@@ -24,6 +24,7 @@ from rosejax.errors import InputError
 from rosejax.lie import se3_exp
 from rosejax.losses import tracking_loss
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
+from rosejax.state import without_features
 from rosejax.types import Camera, Gaussians
 
 
@@ -80,10 +81,12 @@ def track_level(gaussians: Gaussians, camera: Camera, targets: Targets, w2c0, af
     lr = jnp.concatenate([jnp.full(3, cfg.lr_translation) * lr_scale, jnp.full(3, cfg.lr_rotation),
                           jnp.full(2, cfg.lr_exposure)])
     opt = optax.scale_by_adam()
+    use_sem = targets.features is not None and cfg.w_sem > 0
+    g_render = gaussians if use_sem else without_features(gaussians)  # L_sem off: no feature channels
 
     def loss_fn(params):
         w2c = se3_exp(params[:6]) @ w2c0
-        out = render_with_capacity(gaussians, w2c, camera, capacity=capacity)
+        out = render_with_capacity(g_render, w2c, camera, capacity=capacity)
         loss = tracking_loss(out, targets.rgb, targets.depth, targets.depth_conf, targets.features, targets.static,
                              params[6:], tau_sil=cfg.tau_sil, w_color=cfg.w_color, w_depth=cfg.w_depth,
                              w_sem=cfg.w_sem)

@@ -12,7 +12,7 @@ class Gaussians(eqx.Module):
 
     means: world positions; scale = exp(log_scales); quats are (w, x, y, z), normalised where
     used; opacity = sigmoid(opacity_logits); colors are used as given (no SH beyond degree 0);
-    features are low-dimensional semantic features, any d >= 1.
+    features are low-dimensional semantic features, any d >= 0 (0: a render without them).
     """
 
     means: Float[Array, "N 3"]

@@ -311,3 +311,29 @@ def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
     box[30:74, 30:110] = True  # where the poster and its carried copies would be
     assert max((m.masks[t] & box).mean() / box.mean() for t in range(0, 7)) < 0.1
     assert np.mean([_iou(m.masks[t], gts[t]) for t in range(11, 16)]) > 0.4
+
+
+@pytest.mark.compiled
+def test_remask_with_a_static_map_finds_the_walker():
+    """The offline mask round: against a map of the static room (seeded from the true depth off
+    the walker) at the true poses, the recomputed masks cover the walker and little else."""
+    from rosejax.data.synthetic import generate
+    from rosejax.mapping import seed_from_depth
+    from rosejax.pipeline import remask_with_map
+    from rosejax.state import add_gaussians, empty_pool
+    from rosejax.types import Camera
+
+    n = 18
+    seq = generate("walker", frames=n, size=(128, 96))
+    K = seq.K
+    cam = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 128, 96)
+    sel = list(range(0, n, 3))
+    pool = add_gaussians(empty_pool(1024, 1), seed_from_depth(seq.rgb[sel], seq.depth[sel], seq.masks[sel],
+                                                               seq.c2w[sel], K, stride=2))
+    got = remask_with_map(list(range(n)), lambda t: seq.rgb[t], seq.c2w, list(range(0, n, 4)), pool, cam,
+                          masks.MaskConfig())
+    assert sorted(got) == list(range(n))
+    later = range(6, n)  # the first frames have no window / long-term reference yet
+    iou = np.mean([_iou(got[t], seq.masks[t]) for t in later])
+    false_pos = np.mean([(got[t] & ~seq.masks[t]).mean() for t in later])
+    assert iou > 0.45 and false_pos < 0.08, (iou, false_pos)

@@ -159,6 +159,7 @@ def static_dir(tmp_path_factory):
 
 
 SMALL = ["data.size=[128,96]", "mapping.iters=10", "mapping.init_iters=40", "refine.iters=20",
+         "refine.remask_iters=10",
          "tracking.iters=[5]", "init.calib_frames=30"]
 
 
@@ -230,7 +231,9 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
     assert main([str(one), "--out", str(out), "--set", "keyframes.ring_size=0"]) == 2
     assert "keyframes.ring_size" in capsys.readouterr().err
     for bad, key in (("masks.e_th_px=-1", "masks.e_th_px"), ("masks.bogus=1", "bogus"),
-                     ("features.provider=sam9", "features.provider"), ("mapping.w_sc=-0.5", "mapping.w_sc")):
+                     ("features.provider=sam9", "features.provider"), ("mapping.w_sc=-0.5", "mapping.w_sc"),
+                     ("refine.remask_rounds=-1", "refine.remask_rounds"),
+                     ("refine.remask_iters=1.5", "refine.remask_iters")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0] and not out.exists()

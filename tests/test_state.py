@@ -2,7 +2,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rosejax.render import render
-from rosejax.state import add_gaussians, empty_pool, empty_ring, push_keyframe, remove_gaussians, ring_order
+from rosejax.state import (add_gaussians, empty_pool, empty_ring, push_keyframe, remove_gaussians, ring_order,
+                           without_features)
 from tests.helpers import random_gaussians, small_camera
 
 
@@ -42,3 +43,13 @@ def test_keyframe_ring_overwrites_the_oldest():
     order = ring_order(ring)
     assert np.asarray(ring.frame_ids)[order].tolist() == [2, 3, 4]
     assert float(ring.images[order[-1]].mean()) == 4.0
+
+
+def test_a_render_without_features_keeps_colour_depth_and_alpha():
+    g = random_gaussians(40, d=6)
+    cam = small_camera()
+    full, bare = render(g, jnp.eye(4), cam), render(without_features(g), jnp.eye(4), cam)
+    assert bare.features.shape[-1] == 0 and full.features.shape[-1] == 6
+    for a, b in ((full.color, bare.color), (full.depth, bare.depth), (full.alpha, bare.alpha)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    assert float(jnp.max(full.alpha)) > 0.1  # the view sees the Gaussians

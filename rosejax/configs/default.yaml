@@ -106,7 +106,10 @@ ba:
   span: 3                 # each keyframe is matched to the next 3 (direct flows)
   focal: false            # also refine f (self-calibrated only); on teddy it moved f from -0.7 % to +5.2 %
 refine:
-  iters: 150              # photometric refinement iterations over all keyframes (0: off)
+  iters: 600              # photometric refinement iterations over all keyframes (0: off)
+  remask_rounds: 2        # then rounds of: masks recomputed against the refined map at the final poses,
+                          # Gaussians seeded inside them removed, remask_iters more refinement (0: online masks)
+  remask_iters: 300
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
   focal: false            # made ATE and focal worse at this map quality (see the issue note)
   lr_rotation: 0.0002

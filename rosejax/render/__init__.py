@@ -103,8 +103,8 @@ def validate_inputs(gaussians: Gaussians, world_to_camera, camera: Camera) -> No
         got = tuple(getattr(gaussians, name).shape)
         if n < 0 or got != shape:
             raise InputError(f"Gaussians.{name} has shape {got}, expected {shape} (N = {n})")
-    if gaussians.features.ndim != 2 or gaussians.features.shape[0] != n or gaussians.features.shape[1] < 1:
-        raise InputError(f"Gaussians.features has shape {tuple(gaussians.features.shape)}, expected ({n}, d) with d >= 1")
+    if gaussians.features.ndim != 2 or gaussians.features.shape[0] != n:
+        raise InputError(f"Gaussians.features has shape {tuple(gaussians.features.shape)}, expected ({n}, d) with d >= 0")
     if tuple(jnp.shape(world_to_camera)) != (4, 4):
         raise InputError(f"world_to_camera has shape {tuple(jnp.shape(world_to_camera))}, expected (4, 4)")
     if camera.width < 1 or camera.height < 1:
