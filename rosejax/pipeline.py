@@ -299,6 +299,19 @@ def _map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
     return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0)
 
 
+def _map_views(frames, c2w: np.ndarray, pool: GaussianPool, camera: Camera):
+    """(t, w2c (4, 4) float64, map depth, map colour uint8) of the map at each frame's pose."""
+    poses = [jnp.asarray(_invert(c2w[t]), jnp.float32) for t in frames]
+    if not poses:
+        return
+    cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, camera), T, camera)) for T in poses[::10]))
+    for t, w2c in zip(frames, poses):
+        while bool(required_capacity(pool.renderable(w2c, camera), w2c, camera) > cap):
+            cap *= 2
+        d, c = (np.asarray(x) for x in _map_view(pool, w2c, camera, cap))
+        yield t, np.asarray(w2c, np.float64), d, c.astype(np.uint8)
+
+
 def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPool, camera: Camera,
                     mcfg: MaskConfig) -> dict[int, np.ndarray]:
     """Motion masks recomputed, in frame order, by a fresh masker against the (refined) map
@@ -309,19 +322,13 @@ def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPo
     ``rgb_of(t)``: frame t at the working size (None: unreadable, skipped). -> {frame: mask}."""
     masker = MotionMasker(np.asarray(camera.K, np.float64), (camera.width, camera.height), mcfg)
     kf = set(int(k) for k in keyframes)
-    poses = [jnp.asarray(_invert(c2w[t]), jnp.float32) for t in frames]
-    cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, camera), T, camera)) for T in poses[:: 10]))
-    for t, w2c in zip(frames, poses):
+    for t, w2c, d, c in _map_views(frames, c2w, pool, camera):
         rgb = rgb_of(t)
         if rgb is None:
             continue
-        while bool(required_capacity(pool.renderable(w2c, camera), w2c, camera) > cap):
-            cap *= 2
-        d, c = (np.asarray(x) for x in _map_view(pool, w2c, camera, cap))
-        w2c_np = np.asarray(w2c, np.float64)
-        masker(t, rgb, w2c_np, d, c.astype(np.uint8))
+        masker(t, rgb, w2c, d, c)
         if t in kf:
-            masker.add_keyframe(t, rgb, d, w2c_np)
+            masker.add_keyframe(t, rgb, d, w2c)
     return dict(masker.masks)
 
 
