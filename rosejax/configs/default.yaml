@@ -107,7 +107,7 @@ ba:
   focal: false            # also refine f (self-calibrated only); on teddy it moved f from -0.7 % to +5.2 %
 refine:
   iters: 600              # photometric refinement iterations over all keyframes (0: off)
-  remask_rounds: 2        # then rounds of: masks recomputed against the refined map at the final poses,
+  remask_rounds: 3        # then rounds of: masks recomputed against the refined map at the final poses,
                           # Gaussians seeded inside them removed, remask_iters more refinement (0: online masks)
   remask_iters: 300
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
