@@ -704,6 +704,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 f"({timings['ba']:.1f} s)")
 
     def refine(pool, kf_c2w, cam, iters, seed):
+        if iters <= 0:
+            return pool, kf_c2w, cam
         views = Views(rgb=jnp.asarray(np.stack([k[0] for k in kf_store])),
                       depth=jnp.asarray(np.stack([k[1] for k in kf_store])),
                       confidence=jnp.asarray(np.stack([k[2] for k in kf_store])),

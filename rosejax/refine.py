@@ -114,7 +114,7 @@ def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, 
     opt = make_optimizer(params, depth_scale)
     opt_state = opt.init((pool.gaussians, unknowns.xi, unknowns.log_focal))
     rng = np.random.default_rng(seed)
-    order = np.concatenate([rng.permutation(n) for _ in range(-(-iters // n))])[:iters]
+    order = np.concatenate([rng.permutation(n) for _ in range(-(-iters // n))] + [np.zeros(0, int)])[:iters]
     cap = params.step.capacity
     losses = []
     i = 0

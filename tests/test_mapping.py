@@ -35,3 +35,35 @@ def test_densify_where_transparent_or_occluding_and_prune_transparent_or_huge():
     keep = prune_mask(g, list(s.c2w), MappingConfig())
     assert not keep[0] and not keep[1] and keep[2:].all()
     assert select(g, keep).count == g.count - 2
+
+
+def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing():
+    """Colours perturbed away from the map that rendered two keyframes: the refinement (map only,
+    poses and focal held) brings the colour error down; 0 iterations return the pool as given."""
+    import equinox as eqx
+
+    from rosejax.refine import RefineParams, Views, refine_global
+    from rosejax.slam import StepParams
+    from rosejax.state import add_gaussians, empty_pool
+    from tests.helpers import random_gaussians, small_camera, tilted_pose
+
+    cam = small_camera()
+    truth = random_gaussians(60, d=2, scale=(0.1, 0.3))
+    poses = jnp.stack([jnp.eye(4), tilted_pose()])
+    renders = [render(truth, T, cam) for T in poses]
+    views = Views(rgb=jnp.stack([r.color for r in renders]), depth=jnp.stack([r.depth for r in renders]),
+                  confidence=jnp.ones((2, cam.height, cam.width)), static=jnp.ones((2, cam.height, cam.width)),
+                  w2c=poses)
+    noisy = eqx.tree_at(lambda g: g.colors, truth, jnp.clip(truth.colors + 0.3 * jnp.sign(0.5 - truth.colors), 0, 1))
+    pool = add_gaussians(empty_pool(64, 2), noisy)
+    params = RefineParams(step=StepParams(lr_colors=0.02), refine_poses=False, refine_focal=False)
+
+    def colour_error(p):
+        return float(np.mean([np.abs(np.asarray(render(p.renderable(), T, cam).color - views.rgb[k])).mean()
+                              for k, T in enumerate(poses)]))
+
+    same, w2c0, cam0, losses0, _ = refine_global(pool, cam, views, 0, 1.0, params)
+    assert losses0 == [] and np.array_equal(np.asarray(same.gaussians.colors), np.asarray(pool.gaussians.colors))
+    np.testing.assert_allclose(w2c0, np.asarray(poses), atol=1e-6)
+    fitted, _, _, losses, _ = refine_global(pool, cam, views, 40, 1.0, params)
+    assert colour_error(fitted) < 0.5 * colour_error(pool), (colour_error(pool), colour_error(fitted))
