@@ -292,11 +292,11 @@ class Stepper:
 @functools.partial(jax.jit, static_argnames=("capacity",))
 def _map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
     """Depth of the map's surface at a pose (0 where it is transparent, alpha <= 0.5) and its
-    colour (uint8-range float, 0 where transparent)."""
+    colour (uint8-range float, 0 where transparent), and whether the buffer overflowed (both 0 then)."""
     out = render_with_capacity(without_features(pool.renderable(w2c, camera)), w2c, camera, capacity=capacity)
     d = out.depth / jnp.maximum(out.alpha, 1e-6)
     seen = (out.alpha > 0.5) & jnp.isfinite(d)
-    return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0)
+    return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0), out.overflow
 
 
 def _map_views(frames, c2w: np.ndarray, pool: GaussianPool, camera: Camera):
@@ -306,10 +306,11 @@ def _map_views(frames, c2w: np.ndarray, pool: GaussianPool, camera: Camera):
         return
     cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, camera), T, camera)) for T in poses[::10]))
     for t, w2c in zip(frames, poses):
-        while bool(required_capacity(pool.renderable(w2c, camera), w2c, camera) > cap):
+        d, c, overflow = _map_view(pool, w2c, camera, cap)
+        while bool(overflow):  # a view needing more intersections than the sampled ones: grow, redo
             cap *= 2
-        d, c = (np.asarray(x) for x in _map_view(pool, w2c, camera, cap))
-        yield t, np.asarray(w2c, np.float64), d, c.astype(np.uint8)
+            d, c, overflow = _map_view(pool, w2c, camera, cap)
+        yield t, np.asarray(w2c, np.float64), np.asarray(d), np.asarray(c).astype(np.uint8)
 
 
 def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPool, camera: Camera,
@@ -509,7 +510,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         t0 = time.perf_counter()
         d_map = c_map = None
         if mcfg.enabled and int(jnp.sum(state.pool.active)) > 0:
-            d_map, c_map = (np.asarray(x) for x in _map_view(state.pool, jnp.asarray(w2c_guess, jnp.float32),
+            d_map, c_map, _ = (np.asarray(x) for x in _map_view(state.pool, jnp.asarray(w2c_guess, jnp.float32),
                                                              camera, stepper.params.capacity))
             c_map = c_map.astype(np.uint8)
         res = masker(t, rgb, w2c_guess, d_map, c_map)
