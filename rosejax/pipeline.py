@@ -97,7 +97,8 @@ def step_params(cfg: dict, semantic: bool = True) -> tuple[StepParams, RefinePar
                     sc_factor=int(m["sc_factor"]), sc_every=int(m["sc_every"]), sc_prev_grad=bool(m["sc_prev_grad"]),
                     occlusion_aware=bool(m["occlusion_aware"]), w_occ=m["w_occ"], occ_gain=m["occ_gain"])
     rp = RefineParams(step=sp, lr_rotation=r["lr_rotation"], lr_translation=r["lr_translation"],
-                      lr_focal=r["lr_focal"], refine_poses=r["poses"], refine_focal=r["focal"])
+                      lr_focal=r["lr_focal"], refine_poses=r["poses"], refine_focal=r["focal"],
+                      opacity_reset=r["opacity_reset"], prune_opacity=r["prune_opacity"])
     return sp, rp
 
 
@@ -129,8 +130,13 @@ def validate_config(cfg: dict) -> None:
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
-    need(isinstance(cfg["refine"]["remask_iters"], int) and cfg["refine"]["remask_iters"] >= 0,
-         "refine.remask_iters", "iterations >= 0")
+    for key in ("remask_iters", "final_iters"):
+        need(isinstance(cfg["refine"][key], int) and cfg["refine"][key] >= 0, f"refine.{key}", "iterations >= 0")
+    need(0 <= cfg["refine"]["opacity_reset"] < 1, "refine.opacity_reset", "an opacity in [0, 1) (0: off)")
+    need(0 <= cfg["refine"]["prune_opacity"] < 1, "refine.prune_opacity", "an opacity in [0, 1)")
+    need(cfg["refine"]["views"] in ("keyframes", "all"), "refine.views", "'keyframes' or 'all'")
+    need(isinstance(cfg["refine"]["max_views"], int) and cfg["refine"]["max_views"] >= 1,
+         "refine.max_views", "an integer >= 1")
     need(cfg["init"]["calib_frames"] >= 2, "init.calib_frames", "an integer >= 2")
     for key in ("lr_rotation", "lr_translation", "lr_exposure"):
         v = cfg["tracking"][key]
@@ -396,6 +402,20 @@ def move_anchored(pool: GaussianPool, frame_ids, T_world: np.ndarray) -> Gaussia
         quats[sel] = rotmat_to_quat(T[:3, :3][None] @ quat_to_rotmat(q))
     g = eqx.tree_at(lambda x: (x.means, x.quats), g, (jnp.asarray(means, jnp.float32), jnp.asarray(quats, jnp.float32)))
     return pool.with_gaussians(g)
+
+
+def refine_frames(keyframes: list[int], tracked: list[int], views: str, max_views: int) -> list[int]:
+    """The frames the global refinement fits: the keyframes, and with views='all' the other
+    tracked frames too, evenly thinned so that at most max_views frames are held (keyframes
+    always stay)."""
+    kf = sorted(set(keyframes))
+    if views == "keyframes":
+        return kf
+    others = sorted(set(tracked) - set(kf))
+    room = max(max_views - len(kf), 0)
+    if len(others) > room:
+        others = [others[i] for i in np.unique(np.linspace(0, len(others) - 1, room).round().astype(int))] if room else []
+    return sorted(kf + others)
 
 
 def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
@@ -704,27 +724,58 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 f"{n_obs} keyframe observations, rms {rms:.2f} px, focal {float(camera.fx):.2f} -> {K_ba[0, 0]:.2f} px "
                 f"({timings['ba']:.1f} s)")
 
-    def refine(pool, kf_c2w, cam, iters, seed):
+    refine_views = [0]  # frames the last refinement fitted (for the log)
+
+    def refine(pool, kf_c2w, cam, iters, seed, masks, reset):
+        """The photometric refinement over the keyframes and (refine.views: all) the other tracked
+        frames: the keyframes bring their pseudo-depth, every frame its colour off its motion mask
+        (a region a mover hid in every keyframe is filled from the frames that saw it). ``reset``:
+        start with the opacity reset (the first and the last refinement: the fit needs ~600
+        iterations to recover from it, so a reset before each 300-iteration round loses more than
+        it gains; teddy_walker_dev, final map, 300 / 600 / 1200 iterations after a reset: 18.0 /
+        18.6 / 19.0 dB behind the walker, 17.5 dB without)."""
         if iters <= 0:
             return pool, kf_c2w, cam
-        views = Views(rgb=jnp.asarray(np.stack([k[0] for k in kf_store])),
-                      depth=jnp.asarray(np.stack([k[1] for k in kf_store])),
-                      confidence=jnp.asarray(np.stack([k[2] for k in kf_store])),
-                      static=jnp.asarray(np.stack([k[3] for k in kf_store])),
-                      w2c=jnp.asarray(np.stack([_invert(c) for c in kf_c2w]), jnp.float32))
+        frames = refine_frames(keyframes, [int(t) for t in np.flatnonzero(ok)], cfg["refine"]["views"],
+                               int(cfg["refine"]["max_views"]))
+        frames = [t for t in frames if t in slot or cache.rgb(t) is not None]
+        refine_views[0] = len(frames)
+        rgb, depth, conf, static, w2c = [], [], [], [], []
+        for t in frames:
+            if t in slot:
+                k = kf_store[slot[t]]
+                rgb.append(k[0]), depth.append(k[1]), conf.append(k[2]), static.append(k[3])
+                w2c.append(_invert(kf_c2w[slot[t]]))
+                continue
+            img = cache.rgb(t)
+            rgb.append(img.astype(np.float32) / 255.0)
+            depth.append(np.zeros((h, w), np.float32)), conf.append(np.zeros((h, w), np.float32))
+            m = masks.get(t)
+            static.append(np.ones((h, w), np.float32) if m is None else (~m).astype(np.float32))
+            w2c.append(_invert(c2w[t]))
+        views = Views(rgb=jnp.asarray(np.stack(rgb)), depth=jnp.asarray(np.stack(depth)),
+                      confidence=jnp.asarray(np.stack(conf)), static=jnp.asarray(np.stack(static)),
+                      w2c=jnp.asarray(np.stack(w2c), jnp.float32))
+        del rgb, depth, conf, static
         pool, w2c_ref, cam, _, _ = refine_global(pool, cam, views, iters, depth_scale,
-                                                 dataclasses.replace(rparams, step=stepper.params), seed=seed, log=log)
+                                                 dataclasses.replace(rparams, step=stepper.params,
+                                                                     opacity_reset=rparams.opacity_reset if reset else 0.0),
+                                                 seed=seed, log=log)
         if rparams.refine_poses:
-            kf_c2w = np.stack([_invert(T) for T in w2c_ref])
+            c2w_ref = {t: _invert(T) for t, T in zip(frames, w2c_ref)}
+            kf_c2w = np.stack([c2w_ref[k] for k in keyframes])
             reanchor(kf_c2w)
+            for t, c in c2w_ref.items():  # the other refined frames keep their own refined pose
+                c2w[t] = c
         return pool, kf_c2w, cam
 
     if cfg["refine"]["iters"] > 0:
         t0 = time.perf_counter()
         f_before = float(cam_final.fx)
-        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0)
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0, masker.masks, True)
         timings["refine"] = time.perf_counter() - t0
-        log(f"global refinement: {cfg['refine']['iters']} iterations over {len(keyframes)} keyframes (poses "
+        log(f"global refinement: {cfg['refine']['iters']} iterations over {refine_views[0]} frames "
+            f"({len(keyframes)} keyframes; poses "
             f"{'on' if rparams.refine_poses else 'off'}, focal {f_before:.2f} -> {float(cam_final.fx):.2f} px, "
             f"{timings['refine']:.1f} s)")
 
@@ -751,11 +802,13 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         pool = pool.with_active(active)
         masks_out.update(new)
         t1 = time.perf_counter()
-        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["remask_iters"]), r + 1)
+        last = r == rounds - 1  # the last round's refinement is the final fit: longer, after an opacity reset
+        iters = int(cfg["refine"]["final_iters" if last else "remask_iters"])
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, iters, r + 1, masks_out, last)
         timings["remask"] += time.perf_counter() - t0
         log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "
             f"(mean dynamic {np.mean([m.mean() for m in new.values()]):.1%}), {removed} Gaussians seeded inside "
-            f"the new masks removed, {cfg['refine']['remask_iters']} refinement iterations "
+            f"the new masks removed, {iters} refinement iterations "
             f"({t1 - t0:.1f} + {time.perf_counter() - t1:.1f} s)")
 
     # final renders at the keyframes (mesh)

@@ -35,6 +35,15 @@ class RefineParams:
     lr_focal: float = 2e-4  # on log f
     refine_poses: bool = True
     refine_focal: bool = True
+    #: every opacity is clipped to at most this before the iterations (0: off), and Gaussians
+    #: still below prune_opacity after them are removed: 3DGS's opacity reset, which clears the
+    #: floaters that an online map accumulates (measured on teddy_walker_dev: +1.2 dB behind the
+    #: walker over 600 iterations, against +0.25 dB for the same iterations without it)
+    opacity_reset: float = 0.01
+    prune_opacity: float = 0.02
+    #: ... only in a refinement of at least this many iterations: the opacities need a few hundred
+    #: steps to come back (10 iterations after a reset left a 30-frame test map empty)
+    reset_min_iters: int = 300
 
 
 class Views(eqx.Module):
@@ -103,6 +112,13 @@ def refine_step(unknowns: Unknowns, opt_state, camera: Camera, views: Views, k, 
     return Unknowns(pool.with_gaussians(g), xi, lf), opt_state, loss, overflow
 
 
+def reset_opacity(pool: GaussianPool, ceiling: float) -> GaussianPool:
+    """Every Gaussian's opacity clipped to at most ``ceiling`` (in (0, 1))."""
+    g = pool.gaussians
+    lim = float(np.log(ceiling / (1.0 - ceiling)))
+    return pool.with_gaussians(eqx.tree_at(lambda x: x.opacity_logits, g, jnp.minimum(g.opacity_logits, lim)))
+
+
 def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, depth_scale: float,
                   params: RefineParams = RefineParams(), seed: int = 0, log=None):
     """Run ``iters`` refinement steps cycling through the keyframes in a shuffled (seeded) order.
@@ -110,6 +126,9 @@ def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, 
     Returns (pool, refined w2c (K, 4, 4), refined camera, last losses).
     """
     n = views.w2c.shape[0]
+    reset = params.opacity_reset > 0 and iters >= max(params.reset_min_iters, 1)
+    if reset:
+        pool = reset_opacity(pool, params.opacity_reset)
     unknowns = Unknowns(pool, jnp.zeros((n, 6), jnp.float32), jnp.float32(0.0))
     opt = make_optimizer(params, depth_scale)
     opt_state = opt.init((pool.gaussians, unknowns.xi, unknowns.log_focal))
@@ -130,4 +149,11 @@ def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, 
             log(f"refine {i:5d}/{iters}  loss {np.mean(losses[-n:]):.4f}")
         i += 1
     w2c = jax.vmap(lambda x, T: se3_exp(x) @ T)(unknowns.xi, views.w2c)
-    return unknowns.pool, np.asarray(w2c, np.float64), camera_of(camera, unknowns.log_focal), losses, cap
+    pool = unknowns.pool
+    if reset:
+        keep = pool.active & (jax.nn.sigmoid(pool.gaussians.opacity_logits) >= params.prune_opacity)
+        if log is not None:
+            log(f"refine: {int(jnp.sum(pool.active) - jnp.sum(keep))} Gaussians below opacity {params.prune_opacity} "
+                f"after the opacity reset removed")
+        pool = pool.with_active(keep)
+    return pool, np.asarray(w2c, np.float64), camera_of(camera, unknowns.log_focal), losses, cap

@@ -1,7 +1,9 @@
 """Seeding, densification and pruning decisions of the mapper."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from rosejax.data.synthetic import generate
 from rosejax.mapping import MappingConfig, densify_mask, prune_mask, seed_from_depth, select
@@ -56,7 +58,7 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
                   w2c=poses)
     noisy = eqx.tree_at(lambda g: g.colors, truth, jnp.clip(truth.colors + 0.3 * jnp.sign(0.5 - truth.colors), 0, 1))
     pool = add_gaussians(empty_pool(64, 2), noisy)
-    params = RefineParams(step=StepParams(lr_colors=0.02), refine_poses=False, refine_focal=False)
+    params = RefineParams(step=StepParams(lr_colors=0.02), refine_poses=False, refine_focal=False, opacity_reset=0.0)
 
     def colour_error(p):
         return float(np.mean([np.abs(np.asarray(render(p.renderable(), T, cam).color - views.rgb[k])).mean()
@@ -67,3 +69,67 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
     np.testing.assert_allclose(w2c0, np.asarray(poses), atol=1e-6)
     fitted, _, _, losses, _ = refine_global(pool, cam, views, 40, 1.0, params)
     assert colour_error(fitted) < 0.5 * colour_error(pool), (colour_error(pool), colour_error(fitted))
+
+
+def test_refinement_frames_keep_every_keyframe_and_thin_the_others_evenly():
+    from rosejax.pipeline import refine_frames
+
+    kf = [0, 7, 12, 40]
+    tracked = list(range(50))
+    assert refine_frames(kf, tracked, "keyframes", 400) == kf
+    assert refine_frames(kf, tracked, "all", 400) == tracked
+    some = refine_frames(kf, tracked, "all", 14)
+    assert len(some) == 14 and set(kf) <= set(some) and some == sorted(some)
+    gaps = np.diff([f for f in some if f not in kf])
+    assert gaps.max() - gaps.min() <= 2  # evenly spread over the sequence
+    assert refine_frames(kf, tracked, "all", 3) == kf  # the keyframes stay even over the budget
+
+
+@pytest.mark.compiled
+def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
+    """An opaque red blob in front of the scene, and a Gaussian behind both cameras: after the
+    refinement with the opacity reset the blob is far weaker than after the same refinement
+    without it, the unseen Gaussian is removed, the scene's Gaussians stay, and the views are
+    fitted better than before; 0 iterations change nothing."""
+    from rosejax.refine import RefineParams, Views, refine_global
+    from rosejax.slam import StepParams
+    from rosejax.state import add_gaussians, empty_pool
+    from rosejax.types import Gaussians
+    from tests.helpers import random_gaussians, small_camera, tilted_pose
+
+    cam = small_camera()
+    truth = random_gaussians(60, d=2, scale=(0.1, 0.3))
+    poses = jnp.stack([jnp.eye(4), tilted_pose()])
+    renders = [render(truth, T, cam) for T in poses]
+    views = Views(rgb=jnp.stack([r.color for r in renders]), depth=jnp.stack([r.depth for r in renders]),
+                  confidence=jnp.ones((2, cam.height, cam.width)), static=jnp.ones((2, cam.height, cam.width)),
+                  w2c=poses)
+    z = float(np.median(np.asarray(truth.means[:, 2])))
+    extra = Gaussians(means=jnp.array([[0.0, 0.0, 0.4 * z], [0.0, 0.0, -z]]),  # the floater; one behind the cameras
+                      log_scales=jnp.log(jnp.full((2, 3), 0.08 * z)), quats=jnp.array([[1.0, 0, 0, 0]] * 2),
+                      opacity_logits=jnp.array([4.0, 4.0]), colors=jnp.array([[1.0, 0.0, 0.0]] * 2),
+                      features=jnp.zeros((2, 2)))
+    pool = add_gaussians(empty_pool(64, 2), jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), truth, extra))
+
+    def colour_error(p):
+        return float(np.mean([np.abs(np.asarray(render(p.renderable(), T, cam).color - views.rgb[k])).mean()
+                              for k, T in enumerate(poses)]))
+
+    def run(reset, iters=60, min_iters=1):
+        params = RefineParams(step=StepParams(), refine_poses=False, refine_focal=False, opacity_reset=reset,
+                              prune_opacity=0.02, reset_min_iters=min_iters)
+        return refine_global(pool, cam, views, iters, 1.0, params)[0]
+
+    same = run(0.01, iters=0)
+    assert np.array_equal(np.asarray(same.gaussians.opacity_logits), np.asarray(pool.gaussians.opacity_logits))
+    assert np.array_equal(np.asarray(same.active), np.asarray(pool.active))
+    plain, reset = run(0.0), run(0.01)
+    short = run(0.01, min_iters=61)  # too few iterations to recover from a reset: none is done
+    assert np.array_equal(np.asarray(short.active), np.asarray(plain.active))
+    np.testing.assert_allclose(np.asarray(short.gaussians.opacity_logits), np.asarray(plain.gaussians.opacity_logits))
+    opacity = lambda p: np.asarray(jax.nn.sigmoid(p.gaussians.opacity_logits))  # noqa: E731
+    assert opacity(reset)[60] < 0.3 * opacity(plain)[60], (opacity(reset)[60], opacity(plain)[60])
+    active = np.asarray(reset.active)
+    assert np.asarray(plain.active)[61] and not active[61], "the Gaussian no view sees was not removed"
+    assert active[:60].mean() >= 0.9, active[:60].mean()
+    assert colour_error(reset) < 0.6 * colour_error(pool), (colour_error(pool), colour_error(reset))

@@ -159,7 +159,7 @@ def static_dir(tmp_path_factory):
 
 
 SMALL = ["data.size=[128,96]", "mapping.iters=10", "mapping.init_iters=40", "refine.iters=20",
-         "refine.remask_iters=10",
+         "refine.remask_iters=10", "refine.final_iters=10",
          "tracking.iters=[5]", "init.calib_frames=30"]
 
 
@@ -233,7 +233,9 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
     for bad, key in (("masks.e_th_px=-1", "masks.e_th_px"), ("masks.bogus=1", "bogus"),
                      ("features.provider=sam9", "features.provider"), ("mapping.w_sc=-0.5", "mapping.w_sc"),
                      ("refine.remask_rounds=-1", "refine.remask_rounds"),
-                     ("refine.remask_iters=1.5", "refine.remask_iters")):
+                     ("refine.remask_iters=1.5", "refine.remask_iters"),
+                     ("refine.final_iters=-3", "refine.final_iters"), ("refine.views=some", "refine.views"),
+                     ("refine.opacity_reset=1.5", "refine.opacity_reset"), ("refine.max_views=0", "refine.max_views")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0] and not out.exists()

@@ -106,10 +106,16 @@ ba:
   span: 3                 # each keyframe is matched to the next 3 (direct flows)
   focal: false            # also refine f (self-calibrated only); on teddy it moved f from -0.7 % to +5.2 %
 refine:
-  iters: 600              # photometric refinement iterations over all keyframes (0: off)
+  iters: 600              # photometric refinement iterations over the refinement views (0: off)
   remask_rounds: 3        # then rounds of: masks recomputed against the refined map at the final poses,
                           # Gaussians seeded inside them removed, remask_iters more refinement (0: online masks)
-  remask_iters: 300
+  remask_iters: 300       # ... in each round but the last
+  final_iters: 900        # ... in the last round (the final fit, after an opacity reset)
+  views: all              # the refinement fits every tracked frame off its mask (keyframes: keyframes only)
+  opacity_reset: 0.01     # the first and the final refinement (if >= 300 iterations) start with every opacity clipped to this
+                          # (3DGS's reset: clears floaters; 0: off)
+  prune_opacity: 0.02     # ... and ends removing the Gaussians still below this
+  max_views: 400          # at most this many frames held for it (evenly thinned; keyframes always kept)
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
   focal: false            # made ATE and focal worse at this map quality (see the issue note)
   lr_rotation: 0.0002
