@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from rosejax.data.synthetic import generate
-from rosejax.mapping import MappingConfig, densify_mask, prune_mask, seed_from_depth, select
+from rosejax.mapping import (
+    MappingConfig,
+    densify_mask,
+    prune_mask,
+    seed_from_depth,
+    select,
+)
 from rosejax.render import render
 
 
@@ -127,7 +133,7 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
     short = run(0.01, min_iters=61)  # too few iterations to recover from a reset: none is done
     assert np.array_equal(np.asarray(short.active), np.asarray(plain.active))
     np.testing.assert_allclose(np.asarray(short.gaussians.opacity_logits), np.asarray(plain.gaussians.opacity_logits))
-    opacity = lambda p: np.asarray(jax.nn.sigmoid(p.gaussians.opacity_logits))  # noqa: E731
+    opacity = lambda p: np.asarray(jax.nn.sigmoid(p.gaussians.opacity_logits))
     assert opacity(reset)[60] < 0.3 * opacity(plain)[60], (opacity(reset)[60], opacity(plain)[60])
     active = np.asarray(reset.active)
     assert np.asarray(plain.active)[61] and not active[61], "the Gaussian no view sees was not removed"
