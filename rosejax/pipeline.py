@@ -5,8 +5,9 @@ Host-side (and why): reading and resizing frames (files); OpenCV DIS flow and RA
 JAX equivalent); the keyframe decision and the keyframe pseudo-depth (data-dependent control
 flow on flow statistics); growing the Gaussian capacity and the intersection buffer (they change
 array shapes, i.e. re-compile); writing outputs. Everything that touches the map is in the step.
-Deterministic: fixed RANSAC seeds, PRNG keys derived from the frame index, a seeded shuffle in
-the refinement.
+Deterministic on a quiet machine: fixed RANSAC seeds, PRNG keys derived from the frame index, a
+seeded shuffle in the refinement (runs made while other jobs loaded the 2 cores have diverged
+from a quiet run: multi-threaded OpenCV or XLA reductions are suspected, not yet pinned down).
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
-"""Final global refinement: keyframe poses, the focal length and the whole map, jointly, by Adam
-through the renderer over every keyframe (paper Sec. "global refinement"; MonoGS's colour
-refinement plus poses and intrinsics).
+"""Final global refinement: the view poses, the focal length and the whole map, jointly, by Adam
+through the renderer over a set of views — the keyframes, with their pseudo-depth, and
+optionally the other tracked frames, by colour (paper Sec. "global refinement"; MonoGS's colour
+refinement plus poses and intrinsics), optionally after 3DGS's opacity reset.
 
 ``refine_step`` is pure and jitted; ``refine_global`` is the host driver (deterministic
-keyframe order, buffer growth on overflow). The first keyframe's pose is held fixed (it fixes
+view order, buffer growth on overflow). The first view's pose is held fixed (it fixes
 the world frame); the monocular scale is held by the pseudo-depth terms.
 """
 
@@ -47,7 +48,7 @@ class RefineParams:
 
 
 class Views(eqx.Module):
-    """Every keyframe, stacked (K, ...)."""
+    """The refinement's views, stacked (K, ...): depth / confidence 0 where a view has no pseudo-depth."""
 
     rgb: Float[Array, "K H W 3"]
     depth: Float[Array, "K H W"]
@@ -121,7 +122,7 @@ def reset_opacity(pool: GaussianPool, ceiling: float) -> GaussianPool:
 
 def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, depth_scale: float,
                   params: RefineParams = RefineParams(), seed: int = 0, log=None):
-    """Run ``iters`` refinement steps cycling through the keyframes in a shuffled (seeded) order.
+    """Run ``iters`` refinement steps cycling through the views in a shuffled (seeded) order.
 
     Returns (pool, refined w2c (K, 4, 4), refined camera, last losses).
     """
