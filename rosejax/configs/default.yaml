@@ -110,7 +110,7 @@ refine:
   remask_rounds: 3        # then rounds of: masks recomputed against the refined map at the final poses,
                           # Gaussians seeded inside them removed, remask_iters more refinement (0: online masks)
   remask_iters: 300       # ... in each round but the last
-  final_iters: 900        # ... in the last round (the final fit, after an opacity reset)
+  final_iters: 1200       # ... in the last round (the final fit, after an opacity reset; its masks come before it)
   views: all              # the refinement fits every tracked frame off its mask (keyframes: keyframes only)
   opacity_reset: 0.01     # the first and the final refinement (if >= 300 iterations) start with every opacity clipped to this
                           # (3DGS's reset: clears floaters; 0: off)
