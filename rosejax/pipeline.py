@@ -726,6 +726,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 f"({timings['ba']:.1f} s)")
 
     refine_views = [0]  # frames the last refinement fitted (for the log)
+    view_rgb: dict[int, np.ndarray | None] = {}  # non-keyframe views, uint8, kept across the refinements
 
     def refine(pool, kf_c2w, cam, iters, seed, masks, reset):
         """The photometric refinement over the keyframes and (refine.views: all) the other tracked
@@ -739,17 +740,19 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             return pool, kf_c2w, cam
         frames = refine_frames(keyframes, [int(t) for t in np.flatnonzero(ok)], cfg["refine"]["views"],
                                int(cfg["refine"]["max_views"]))
-        frames = [t for t in frames if t in slot or cache.rgb(t) is not None]
-        refine_views[0] = len(frames)
-        rgb, depth, conf, static, w2c = [], [], [], [], []
+        rgb, depth, conf, static, w2c, used = [], [], [], [], [], []
         for t in frames:
             if t in slot:
                 k = kf_store[slot[t]]
                 rgb.append(k[0]), depth.append(k[1]), conf.append(k[2]), static.append(k[3])
-                w2c.append(_invert(kf_c2w[slot[t]]))
+                w2c.append(_invert(kf_c2w[slot[t]])), used.append(t)
                 continue
-            img = cache.rgb(t)
-            rgb.append(img.astype(np.float32) / 255.0)
+            if t not in view_rgb:  # decoded once for all the refinements (the frame cache is bounded)
+                view_rgb[t] = cache.rgb(t)
+            if view_rgb[t] is None:
+                continue
+            used.append(t)
+            rgb.append(view_rgb[t].astype(np.float32) / 255.0)
             depth.append(np.zeros((h, w), np.float32)), conf.append(np.zeros((h, w), np.float32))
             m = masks.get(t)
             static.append(np.ones((h, w), np.float32) if m is None else (~m).astype(np.float32))
@@ -758,6 +761,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                       confidence=jnp.asarray(np.stack(conf)), static=jnp.asarray(np.stack(static)),
                       w2c=jnp.asarray(np.stack(w2c), jnp.float32))
         del rgb, depth, conf, static
+        frames = used
+        refine_views[0] = len(frames)
         pool, w2c_ref, cam, _, _ = refine_global(pool, cam, views, iters, depth_scale,
                                                  dataclasses.replace(rparams, step=stepper.params,
                                                                      opacity_reset=rparams.opacity_reset if reset else 0.0),

@@ -1,5 +1,7 @@
 """Seeding, densification and pruning decisions of the mapper."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,14 +47,9 @@ def test_densify_where_transparent_or_occluding_and_prune_transparent_or_huge():
     assert select(g, keep).count == g.count - 2
 
 
-def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing():
-    """Colours perturbed away from the map that rendered two keyframes: the refinement (map only,
-    poses and focal held) brings the colour error down; 0 iterations return the pool as given."""
-    import equinox as eqx
-
-    from rosejax.refine import RefineParams, Views, refine_global
-    from rosejax.slam import StepParams
-    from rosejax.state import add_gaussians, empty_pool
+def _two_view_scene():
+    """60 random Gaussians rendered from two poses -> (camera, Gaussians, refinement Views)."""
+    from rosejax.refine import Views
     from tests.helpers import random_gaussians, small_camera, tilted_pose
 
     cam = small_camera()
@@ -62,17 +59,34 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
     views = Views(rgb=jnp.stack([r.color for r in renders]), depth=jnp.stack([r.depth for r in renders]),
                   confidence=jnp.ones((2, cam.height, cam.width)), static=jnp.ones((2, cam.height, cam.width)),
                   w2c=poses)
+    return cam, truth, views
+
+
+def _colour_error(pool, cam, views) -> float:
+    """Mean absolute colour error of the pool's renders at the views' poses."""
+    return float(np.mean([np.abs(np.asarray(render(pool.renderable(), T, cam).color - views.rgb[k])).mean()
+                          for k, T in enumerate(views.w2c)]))
+
+
+def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing():
+    """Colours perturbed away from the map that rendered two keyframes: the refinement (map only,
+    poses and focal held) brings the colour error down; 0 iterations return the pool as given."""
+    import equinox as eqx
+
+    from rosejax.refine import RefineParams, refine_global
+    from rosejax.slam import StepParams
+    from rosejax.state import add_gaussians, empty_pool
+
+    cam, truth, views = _two_view_scene()
     noisy = eqx.tree_at(lambda g: g.colors, truth, jnp.clip(truth.colors + 0.3 * jnp.sign(0.5 - truth.colors), 0, 1))
     pool = add_gaussians(empty_pool(64, 2), noisy)
     params = RefineParams(step=StepParams(lr_colors=0.02), refine_poses=False, refine_focal=False, opacity_reset=0.0)
 
-    def colour_error(p):
-        return float(np.mean([np.abs(np.asarray(render(p.renderable(), T, cam).color - views.rgb[k])).mean()
-                              for k, T in enumerate(poses)]))
+    colour_error = functools.partial(_colour_error, cam=cam, views=views)
 
     same, w2c0, cam0, losses0, _ = refine_global(pool, cam, views, 0, 1.0, params)
     assert losses0 == [] and np.array_equal(np.asarray(same.gaussians.colors), np.asarray(pool.gaussians.colors))
-    np.testing.assert_allclose(w2c0, np.asarray(poses), atol=1e-6)
+    np.testing.assert_allclose(w2c0, np.asarray(views.w2c), atol=1e-6)
     fitted, _, _, losses, _ = refine_global(pool, cam, views, 40, 1.0, params)
     assert colour_error(fitted) < 0.5 * colour_error(pool), (colour_error(pool), colour_error(fitted))
 
@@ -97,19 +111,12 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
     refinement with the opacity reset the blob is far weaker than after the same refinement
     without it, the unseen Gaussian is removed, the scene's Gaussians stay, and the views are
     fitted better than before; 0 iterations change nothing."""
-    from rosejax.refine import RefineParams, Views, refine_global
+    from rosejax.refine import RefineParams, refine_global
     from rosejax.slam import StepParams
     from rosejax.state import add_gaussians, empty_pool
     from rosejax.types import Gaussians
-    from tests.helpers import random_gaussians, small_camera, tilted_pose
 
-    cam = small_camera()
-    truth = random_gaussians(60, d=2, scale=(0.1, 0.3))
-    poses = jnp.stack([jnp.eye(4), tilted_pose()])
-    renders = [render(truth, T, cam) for T in poses]
-    views = Views(rgb=jnp.stack([r.color for r in renders]), depth=jnp.stack([r.depth for r in renders]),
-                  confidence=jnp.ones((2, cam.height, cam.width)), static=jnp.ones((2, cam.height, cam.width)),
-                  w2c=poses)
+    cam, truth, views = _two_view_scene()
     z = float(np.median(np.asarray(truth.means[:, 2])))
     extra = Gaussians(means=jnp.array([[0.0, 0.0, 0.4 * z], [0.0, 0.0, -z]]),  # the floater; one behind the cameras
                       log_scales=jnp.log(jnp.full((2, 3), 0.08 * z)), quats=jnp.array([[1.0, 0, 0, 0]] * 2),
@@ -117,9 +124,7 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
                       features=jnp.zeros((2, 2)))
     pool = add_gaussians(empty_pool(64, 2), jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), truth, extra))
 
-    def colour_error(p):
-        return float(np.mean([np.abs(np.asarray(render(p.renderable(), T, cam).color - views.rgb[k])).mean()
-                              for k, T in enumerate(poses)]))
+    colour_error = functools.partial(_colour_error, cam=cam, views=views)
 
     def run(reset, iters=60, min_iters=1):
         params = RefineParams(step=StepParams(), refine_poses=False, refine_focal=False, opacity_reset=reset,
