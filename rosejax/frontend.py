@@ -15,6 +15,14 @@ the new keyframe along the backward flow and transformed by the tracked relative
 fused, weighted, with the depth triangulated from that flow (confidence W from parallax and the
 forward-backward check); the fused weight is kept per pixel (capped) so that older evidence
 does not freeze the estimate.
+
+Wide-baseline depth (``wide_baseline_depth``, used before the final refinement at the final
+poses): neighbouring keyframes are a few cm apart, so a far background's parallax between them
+is within the flow noise, and a weight taken from the triangulated point's own angle favours the
+pixels that the noise made nearer. A keyframe is triangulated again against the keyframe with the
+longest baseline within WIDE_MAX_ROTATION_DEG, on DIS flow computed after the rotation is removed
+(``derotated_flow``), with an information that depends on the baseline, not on the measured
+depth (``triangulate_inverse_depth``).
 """
 
 from __future__ import annotations
@@ -25,8 +33,14 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from rosejax.geometry import epipolar
 from rosejax.geometry import flow as flowmod
-from rosejax.geometry.twoview import depth_confidence, triangulate_flow
+from rosejax.geometry.twoview import (
+    ANGLE_REF_DEG,
+    depth_confidence,
+    fundamental_from_pose,
+    triangulate_flow,
+)
 
 #: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates)
 PNP_STRIDE: int = 4
@@ -43,6 +57,15 @@ DEPTH_CARRY_CAP: float = 2.0
 FUSE_MAX_RELATIVE_DIFF: float = 0.2
 #: plausible depths as multiples of the keyframe's median depth
 DEPTH_RANGE: tuple[float, float] = (0.2, 8.0)
+#: the wide-baseline partner of a keyframe: the other keyframe with the longest baseline whose
+#: rotation to it is at most WIDE_MAX_ROTATION_DEG (de-rotated DIS flow held up to ~13 deg on TUM
+#: teddy and failed at 18 deg), if that baseline is at least WIDE_MIN_GAIN x the nearest one's
+WIDE_MAX_ROTATION_DEG: float = 15.0
+WIDE_MIN_GAIN: float = 2.0
+#: ... and its correspondences further than this (px, Sampson) from their epipolar line are dropped
+WIDE_EPIPOLAR_PX: float = 2.0
+#: ... and the triangulation weight at which a wide-baseline depth counts (one triangulation at ANGLE_REF)
+WIDE_MIN_WEIGHT: float = 1.0
 #: forward-backward threshold (px) of the triangulation confidence (as in the initialisation)
 TRI_FB_THRESHOLD_PX: float = 2.0
 
@@ -106,6 +129,92 @@ def median_flow(flow: flowmod.FlowResult) -> float:
     if not flow.valid.any():
         return float("inf")
     return float(np.median(np.linalg.norm(flow.flow[flow.valid], axis=-1)))
+
+
+def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.ndarray, K: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse depth (H, W) of keyframe n's pixels triangulated from the flow n -> x (H, W, 2)
+    with per-pixel confidence conf (H, W) (T_xn: camera x -> camera n), and its information per
+    squared inverse depth (H, W).
+
+    The information is conf x (b_perp / ANGLE_REF)^2, b_perp the baseline across the pixel's ray:
+    a point at inverse depth rho shows the parallax rho b_perp, so rho^2 x information =
+    (parallax / ANGLE_REF)^2 is the usual angle weight. Unlike a weight computed from the
+    triangulated point's own angle, it does not depend on the measured depth, so the fusion does
+    not prefer the measurements that a flow error made nearer (measured on TUM teddy: the
+    confident 3-5 cm-baseline triangulations of its 5 m walls came out at 0.2-0.3 x their depth).
+    """
+    h, w = flow_nx.shape[:2]
+    T_nx = np.linalg.inv(T_xn)  # camera n -> camera x
+    Kj = jnp.asarray(K, jnp.float32)
+    d_tri, _, front = triangulate_flow(jnp.asarray(flow_nx, jnp.float32), Kj, Kj, jnp.asarray(T_nx, jnp.float32))
+    d_tri = np.asarray(d_tri)
+    ok = np.asarray(front) & np.isfinite(d_tri) & (d_tri > 0) & (conf > 0)
+    centre = T_xn[:3, 3]  # camera x's centre in n's frame
+    grid = flowmod.pixel_grid(h, w)
+    ray = np.stack([(grid[..., 0] - K[0, 2]) / K[0, 0], (grid[..., 1] - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    b_perp = np.linalg.norm(centre - (ray @ centre)[..., None] * ray, axis=-1)
+    info = np.where(ok, conf * np.square(b_perp / np.deg2rad(ANGLE_REF_DEG)), 0.0)
+    return np.where(ok, 1.0 / np.where(ok, d_tri, 1.0), 0.0), info
+
+
+def derotated_flow(rgb_n: np.ndarray, rgb_x: np.ndarray, T_xn: np.ndarray, K: np.ndarray, *,
+                   preset: str = flowmod.DEFAULT_PRESET, dis=None, static_x: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Flow n -> x (H, W, 2) and its confidence (H, W) over a wide baseline, computed after
+    removing the rotation: image x is warped by the homography at infinity K R_xn^T K^-1 into n's
+    orientation, so that the flow left is parallax (the far background's flow between keyframes
+    20 and 36 of TUM teddy is ~90 px of rotation, beyond DIS; de-rotated it is ~13 px). The flow
+    is mapped back to x's pixels. static_x: (H, W) bool, x's static pixels (a target on a mover
+    gets confidence 0); so does a pixel further than WIDE_EPIPOLAR_PX from its epipolar line."""
+    h, w = rgb_n.shape[:2]
+    H = K @ T_xn[:3, :3].T @ np.linalg.inv(K)  # n pixel -> x pixel, for points at infinity
+    warped = cv2.warpPerspective(np.ascontiguousarray(rgb_x), H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_REPLICATE)
+    fl = flowmod.flow_with_check(warped, rgb_n, preset=preset, dis=dis)  # x' -> n, and n -> x'
+    _, conf = flowmod.fb_confidence(flowmod.fb_error(fl.flow_bw, fl.flow), TRI_FB_THRESHOLD_PX)
+    grid = flowmod.pixel_grid(h, w)
+    q = grid + fl.flow_bw  # n's pixels in x' (n's orientation)
+    qh = np.concatenate([q, np.ones((h, w, 1), np.float32)], -1) @ H.T
+    target = qh[..., :2] / np.where(np.abs(qh[..., 2:]) > 1e-9, qh[..., 2:], 1e-9)
+    inside = (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
+    conf = np.where(inside & (qh[..., 2] > 0), conf, 0.0)
+    # off its epipolar line (under the tracked pose): a mover, or a flow blunder; over a wide
+    # baseline a mover's flow has had time to leave the line, and its triangulation weighs a lot
+    T_nx = np.linalg.inv(T_xn)
+    F = fundamental_from_pose(K, K, T_nx[:3, :3], T_nx[:3, 3])
+    sampson = np.asarray(epipolar.sampson_map(jnp.asarray(F, jnp.float32), jnp.asarray(target - grid, jnp.float32)))
+    conf = np.where(sampson <= WIDE_EPIPOLAR_PX ** 2, conf, 0.0)
+    if static_x is not None:
+        on_static = flowmod.sample_bilinear(static_x.astype(np.float32), target.astype(np.float32))
+        conf = np.where(on_static > 0.99, conf, 0.0)
+    return (target - grid).astype(np.float32), conf.astype(np.float32)
+
+
+def wide_partner(w2c_n: np.ndarray, candidates: dict[int, np.ndarray], baseline_pn: float) -> int | None:
+    """The previous keyframe (frame id in ``candidates``: id -> c2w) to triangulate the new keyframe
+    (w2c_n) against over a wide baseline, or None (see WIDE_MAX_ROTATION_DEG)."""
+    best, best_b = None, WIDE_MIN_GAIN * baseline_pn
+    for i, c2w in candidates.items():
+        T = w2c_n @ c2w
+        angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        b = float(np.linalg.norm(T[:3, 3]))
+        if angle <= WIDE_MAX_ROTATION_DEG and b > best_b:
+            best, best_b = i, b
+    return best
+
+
+def wide_baseline_depth(rgb_n: np.ndarray, rgb_x: np.ndarray, T_xn: np.ndarray, K: np.ndarray, *,
+                        preset: str = flowmod.DEFAULT_PRESET, dis=None, static_x: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H, W; 0: none) and weight (H, W) of keyframe n triangulated against keyframe x over a
+    wide baseline (``derotated_flow``), kept where the weight reaches WIDE_MIN_WEIGHT."""
+    f, c = derotated_flow(rgb_n, rgb_x, T_xn, K, preset=preset, dis=dis, static_x=static_x)
+    rho, info = triangulate_inverse_depth(f, c, T_xn, K)
+    weight = np.square(rho) * info
+    good = (rho > 0) & (weight >= WIDE_MIN_WEIGHT)
+    return np.where(good, 1.0 / np.where(good, rho, 1.0), 0.0).astype(np.float32), np.where(good, weight, 0.0).astype(np.float32)
 
 
 def fuse_keyframe_depth(prev_depth: np.ndarray, prev_weight: np.ndarray, flow: flowmod.FlowResult,

@@ -74,6 +74,17 @@ def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int =
     )
 
 
+def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tolerance: float, stride: int,
+                            feature_dim: int = 1) -> Gaussians:
+    """Gaussians on ``depth`` (H, W; 0: none) where the map's surface ``map_depth`` (H, W; 0: the
+    map is transparent) is further than ``tolerance`` (relative, in log depth) from it, on static
+    pixels (``static`` (H, W) bool). rgb (H, W, 3) uint8; c2w (4, 4); K (3, 3)."""
+    tol = np.log1p(tolerance)
+    off = ((depth > 0) & (map_depth > 0) & static
+           & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
+    return seed_from_depth(rgb[None], depth[None], ~off[None], c2w[None], K, stride, feature_dim)
+
+
 def concat(a: Gaussians, b: Gaussians) -> Gaussians:
     return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
 

@@ -33,10 +33,11 @@ from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
+from rosejax.mapping import seed_where_depth_is_off
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
-from rosejax.state import GaussianPool, grow, init_state, without_features
+from rosejax.state import GaussianPool, add_gaussians, grow, init_state, without_features
 from rosejax.tracking import TrackingConfig, pyramid_targets
 from rosejax.types import Camera
 
@@ -131,6 +132,7 @@ def validate_config(cfg: dict) -> None:
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
+    need(0.0 < cfg["refine"]["reseed_depth_diff"] <= 10.0, "refine.reseed_depth_diff", "a number in (0, 10]")
     for key in ("remask_iters", "final_iters"):
         need(isinstance(cfg["refine"][key], int) and cfg["refine"][key] >= 0, f"refine.{key}", "iterations >= 0")
     need(0 <= cfg["refine"]["opacity_reset"] < 1, "refine.opacity_reset", "an opacity in [0, 1) (0: off)")
@@ -775,9 +777,49 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                 c2w[t] = c
         return pool, kf_c2w, cam
 
+    def wide_reseed(pool):
+        """Before the final fit: every keyframe triangulated against a wide-baseline partner at the
+        final poses (``frontend.wide_baseline_depth``); where the map's surface is further than
+        refine.reseed_depth_diff (relative) from that depth, Gaussians are seeded on it. The online
+        keyframe depth comes from neighbours a few cm apart, whose parallax of a far background is
+        below the flow noise (TUM teddy: its 5 m walls came out at 0.2-0.3 x their depth, and the
+        map with them); the final fit, after its opacity reset, keeps what the views agree with."""
+        if mode != "monocular" or not cfg["refine"]["wide_reseed"] or len(keyframes) < 2:
+            return pool
+        t0 = time.perf_counter()
+        Kf = np.asarray(cam_final.K, np.float64)
+        poses = {k: kf_c2w[s_] for s_, k in enumerate(keyframes)}
+        fdim = pool.gaussians.features.shape[1]
+        seeds, used = [], 0
+        for k, w2c_k, d_map, _ in list(_map_views(keyframes, poses, pool, cam_final)):
+            others = {j: c for j, c in poses.items() if j != k}
+            nearest = min(float(np.linalg.norm((w2c_k @ c)[:3, 3])) for c in others.values())
+            x = frontend.wide_partner(w2c_k, others, nearest)
+            rgb_k, rgb_x = cache.rgb(k), cache.rgb(x) if x is not None else None
+            if rgb_k is None or rgb_x is None:
+                continue
+            used += 1
+            d_wide, _ = frontend.wide_baseline_depth(rgb_k, rgb_x, w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
+                                                     dis=dis, static_x=kf_store[slot[x]][3] > 0.5)
+            g = seed_where_depth_is_off(rgb_k, d_wide, d_map, kf_store[slot[k]][3] > 0.5, poses[k], Kf,
+                                        float(cfg["refine"]["reseed_depth_diff"]), int(cfg["mapping"]["seed_stride"]), fdim)
+            if g.count:
+                seeds.append((k, g))
+        n_new = 0
+        for k, g in seeds:
+            pool = add_gaussians(pool, g, anchor=k)
+            n_new += g.count
+        timings["reseed"] = time.perf_counter() - t0
+        log(f"wide-baseline reseed: {used} of {len(keyframes)} keyframes triangulated against a wide-baseline "
+            f"partner, {n_new} Gaussians seeded where the map's depth was off ({timings['reseed']:.1f} s)")
+        return pool
+
+    rounds = int(cfg["refine"]["remask_rounds"]) if mcfg.enabled and cfg["refine"]["iters"] > 0 else 0
     if cfg["refine"]["iters"] > 0:
         t0 = time.perf_counter()
         f_before = float(cam_final.fx)
+        if rounds == 0:  # the first refinement is the final fit
+            pool = wide_reseed(pool)
         pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0, masker.masks, True)
         timings["refine"] = time.perf_counter() - t0
         log(f"global refinement: {cfg['refine']['iters']} iterations over {refine_views[0]} frames "
@@ -788,7 +830,6 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     # --- offline mask rounds: masks again against the refined map at the final poses, Gaussians
     # their keyframe seeded inside the new masks removed, the map refined with the new masks
     masks_out = dict(masker.masks)
-    rounds = int(cfg["refine"]["remask_rounds"]) if mcfg.enabled and cfg["refine"]["iters"] > 0 else 0
     timings["remask"] = 0.0
     for r in range(rounds):
         t0 = time.perf_counter()
@@ -810,6 +851,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         t1 = time.perf_counter()
         last = r == rounds - 1  # the last round's refinement is the final fit: longer, after an opacity reset
         iters = int(cfg["refine"]["final_iters" if last else "remask_iters"])
+        if last:
+            pool = wide_reseed(pool)
         pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, iters, r + 1, masks_out, last)
         timings["remask"] += time.perf_counter() - t0
         log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "

@@ -108,8 +108,9 @@ def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""], anchor=-1
     return GaussianPool(g, pool.active | take, jnp.where(take, jnp.int32(anchor), pool.anchor))
 
 
-def add_gaussians(pool: GaussianPool, new: Gaussians) -> GaussianPool:
-    """Add Gaussians, doubling the capacity first when the free slots do not suffice."""
+def add_gaussians(pool: GaussianPool, new: Gaussians, anchor: int = -1) -> GaussianPool:
+    """Add Gaussians (spawned by keyframe ``anchor``, -1: none), doubling the capacity first when
+    the free slots do not suffice."""
     n_new = new.count
     if n_new == 0:
         return pool
@@ -118,7 +119,7 @@ def add_gaussians(pool: GaussianPool, new: Gaussians) -> GaussianPool:
     # pad `new` to a power of two so that insertion compiles for few distinct shapes
     pad = 1 << (n_new - 1).bit_length()
     padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.zeros((pad - n_new,) + x.shape[1:], x.dtype)]), new)
-    return _insert(pool, padded, jnp.int32(n_new))
+    return _insert(pool, padded, jnp.int32(n_new), jnp.int32(anchor))
 
 
 def remove_gaussians(pool: GaussianPool, remove: Bool[Array, " M"]) -> GaussianPool:

@@ -144,3 +144,29 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
     assert np.asarray(plain.active)[61] and not active[61], "the Gaussian no view sees was not removed"
     assert active[:60].mean() >= 0.9, active[:60].mean()
     assert colour_error(reset) < 0.6 * colour_error(pool), (colour_error(pool), colour_error(reset))
+
+
+def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
+    from rosejax.mapping import seed_where_depth_is_off
+
+    h, w = 24, 32
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    depth = np.full((h, w), 4.0, np.float32)
+    map_depth = np.full((h, w), 4.4, np.float32)  # 10 % off: within the tolerance
+    map_depth[:, : w // 2] = 2.0  # the left half: the map's surface at half the depth
+    map_depth[1, :] = 0.0  # the map transparent there (a grid row): not this function's business
+    static = np.ones((h, w), bool)
+    static[:, :4] = False  # a mover
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.5, 0.0, 0.0]
+    g = seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, 0.3, 2, 3)
+    means = np.asarray(g.means)
+    assert g.count == (len(range(1, h, 2)) - 1) * len(range(5, w // 2, 2))  # stride-2 grid; row 1, mover out
+    cam = means - c2w[:3, 3]
+    np.testing.assert_allclose(cam[:, 2], 4.0, rtol=1e-6)  # on the new depth, in the camera's frame
+    u = cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2]
+    assert u.min() >= 4 and u.max() < w // 2
+    assert np.asarray(g.features).shape == (g.count, 3)
+    none = seed_where_depth_is_off(rgb, depth, np.full((h, w), 4.4, np.float32), static, c2w, K, 0.3, 2, 3)
+    assert none.count == 0

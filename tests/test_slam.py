@@ -56,6 +56,12 @@ def test_pnp_without_depth_falls_back_to_the_guess(room):
     assert not guess.ok and np.array_equal(guess.T_rt, init)
 
 
+@pytest.fixture(scope="module")
+def room_fine():
+    # 160 x 120: at 64 x 48 the parallax of frames 0 -> 8 is ~2 px, within the fusion's flow noise
+    return generate("static", frames=12, size=(160, 120))
+
+
 def test_keyframe_depth_fusion_recovers_the_true_depth(room):
     # carried: the true depth of keyframe 0; the triangulation of the exact flow agrees with it
     fl, T = _flow_result(room, 0, 8)
@@ -70,6 +76,50 @@ def test_keyframe_depth_fusion_recovers_the_true_depth(room):
     depth2, _ = frontend.fuse_keyframe_depth(bad, np.full_like(d0, 0.1), fl, T, room.K)
     region = good & (np.abs(depth2 - truth) < 0.02 * truth)
     assert region.mean() > 0.5 * good.mean()
+
+
+def test_triangulation_information_does_not_depend_on_the_measured_depth(room_fine):
+    # the same pixels and baseline, flows of the true scene and of one at a third of its depth:
+    # the inverse depths differ 3x, their information does not (a weight from the triangulated
+    # point's own angle would favour the nearer, wrong one)
+    room = room_fine
+    T = room.w2c[8] @ room.c2w[0]
+    d = room.depth[0].astype(np.float32)
+    ones = np.ones(d.shape, np.float32)
+    rho1, info1 = frontend.triangulate_inverse_depth(_exact_flow(d, room.K, T, None), ones, np.linalg.inv(T), room.K)
+    rho3, info3 = frontend.triangulate_inverse_depth(_exact_flow(d / 3, room.K, T, None), ones, np.linalg.inv(T), room.K)
+    both = (info1 > 0) & (info3 > 0)
+    assert both.mean() > 0.9
+    np.testing.assert_allclose(rho1[both], 1 / d[both], rtol=1e-3)
+    np.testing.assert_allclose(rho3[both], 3 / d[both], rtol=1e-3)
+    np.testing.assert_allclose(info1[both], info3[both], rtol=1e-5)
+
+
+def test_derotated_wide_baseline_flow_recovers_the_depth(room_fine):
+    # frames 0 and 11 (15 cm, 7.7 deg apart, 10x the baseline of frames 10 -> 11): the de-rotated DIS
+    # flow must match the exact flow, its triangulation the true depth, and frame 0 is the partner
+    room = room_fine
+    T_xn = room.w2c[11] @ room.c2w[0]  # camera 0 (x) -> camera 11 (n)
+    rgb = [np.asarray(room.rgb[i]) for i in (0, 11)]
+    f, c = frontend.derotated_flow(rgb[1], rgb[0], T_xn, room.K)
+    exact = _exact_flow(room.depth[11].astype(np.float32), room.K, np.linalg.inv(T_xn), None)
+    ok = c > 0.5
+    assert ok.mean() > 0.5
+    assert np.median(np.linalg.norm(f[ok] - exact[ok], axis=-1)) < 0.5
+    depth, weight = frontend.wide_baseline_depth(rgb[1], rgb[0], T_xn, room.K)
+    truth = room.depth[11]
+    sel = depth > 0
+    assert sel.mean() > 0.4 and np.all(weight[sel] >= frontend.WIDE_MIN_WEIGHT)
+    assert np.median(np.abs(depth[sel] - truth[sel]) / truth[sel]) < 0.03
+    # a mover: a static_x mask that marks x's left half gives no depth where the targets fall there
+    half = np.ones(truth.shape, bool)
+    half[:, : truth.shape[1] // 2] = False
+    _, c_half = frontend.derotated_flow(rgb[1], rgb[0], T_xn, room.K, static_x=half)
+    target_u = np.arange(truth.shape[1])[None] + f[..., 0]
+    assert not np.any((c_half > 0) & (target_u < truth.shape[1] // 2 - 1))
+    T_pn = room.w2c[11] @ room.c2w[10]
+    assert frontend.wide_partner(room.w2c[11], {0: room.c2w[0], 10: room.c2w[10]},
+                                 float(np.linalg.norm(T_pn[:3, 3]))) == 0
 
 
 def test_plausible_depth_drops_blunders():
@@ -191,6 +241,7 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert not list(tmp_path.glob(".run-*"))  # no temporary left behind
     # motion masks on a static room: (nearly) nothing is dynamic; per-frame statistics in the log
     assert metrics["mask_mean_dynamic"] < 0.05
+    assert "wide-baseline reseed:" in (out / "log.txt").read_text()
     assert sum(line.startswith("mask ") for line in (out / "log.txt").read_text().splitlines()) == 30
     # semantic features: a provider ran and each keyframe has its PCA picture
     assert metrics["feature_provider"] in ("files", "dino", "plain")
@@ -235,7 +286,8 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.remask_rounds=-1", "refine.remask_rounds"),
                      ("refine.remask_iters=1.5", "refine.remask_iters"),
                      ("refine.final_iters=-3", "refine.final_iters"), ("refine.views=some", "refine.views"),
-                     ("refine.opacity_reset=1.5", "refine.opacity_reset"), ("refine.max_views=0", "refine.max_views")):
+                     ("refine.opacity_reset=1.5", "refine.opacity_reset"), ("refine.max_views=0", "refine.max_views"),
+                     ("refine.reseed_depth_diff=0", "refine.reseed_depth_diff"), ("refine.wide_reseed=2", "refine.wide_reseed")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0] and not out.exists()

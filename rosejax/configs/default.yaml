@@ -116,6 +116,9 @@ refine:
                           # (3DGS's reset: clears floaters; 0: off)
   prune_opacity: 0.02     # ... and ends removing the Gaussians still below this
   max_views: 400          # at most this many frames held for it (evenly thinned; keyframes always kept)
+  wide_reseed: true       # monocular: before the final fit, each keyframe is triangulated against a wide-baseline
+                          # keyframe at the final poses and seeded where the map's depth is off (far background)
+  reseed_depth_diff: 0.3  # ... by more than this, relative
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
   focal: false            # made ATE and focal worse at this map quality (see the issue note)
   lr_rotation: 0.0002
