@@ -132,7 +132,7 @@ def median_flow(flow: flowmod.FlowResult) -> float:
 
 
 def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.ndarray, K: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                              ) -> tuple[np.ndarray, np.ndarray]:
     """Inverse depth (H, W) of keyframe n's pixels triangulated from the flow n -> x (H, W, 2)
     with per-pixel confidence conf (H, W) (T_xn: camera x -> camera n), and its information per
     squared inverse depth (H, W).
@@ -140,9 +140,10 @@ def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.nd
     The information is conf x (b_perp / ANGLE_REF)^2, b_perp the baseline across the pixel's ray:
     a point at inverse depth rho shows the parallax rho b_perp, so rho^2 x information =
     (parallax / ANGLE_REF)^2 is the usual angle weight. Unlike a weight computed from the
-    triangulated point's own angle, it does not depend on the measured depth, so the fusion does
-    not prefer the measurements that a flow error made nearer (measured on TUM teddy: the
-    confident 3-5 cm-baseline triangulations of its 5 m walls came out at 0.2-0.3 x their depth).
+    triangulated point's own angle, it does not depend on the measured depth, so a threshold on it
+    does not prefer the measurements that a flow error made nearer (as the keyframe fusion's angle
+    weight does: on TUM teddy its confident 3-5 cm-baseline triangulations of the 5 m walls came
+    out at 0.2-0.3 x their depth).
     """
     h, w = flow_nx.shape[:2]
     T_nx = np.linalg.inv(T_xn)  # camera n -> camera x
@@ -192,10 +193,11 @@ def derotated_flow(rgb_n: np.ndarray, rgb_x: np.ndarray, T_xn: np.ndarray, K: np
     return (target - grid).astype(np.float32), conf.astype(np.float32)
 
 
-def wide_partner(w2c_n: np.ndarray, candidates: dict[int, np.ndarray], baseline_pn: float) -> int | None:
-    """The previous keyframe (frame id in ``candidates``: id -> c2w) to triangulate the new keyframe
-    (w2c_n) against over a wide baseline, or None (see WIDE_MAX_ROTATION_DEG)."""
-    best, best_b = None, WIDE_MIN_GAIN * baseline_pn
+def wide_partner(w2c_n: np.ndarray, candidates: dict[int, np.ndarray], baseline_ref: float) -> int | None:
+    """The keyframe (frame id in ``candidates``: id -> c2w) to triangulate keyframe n (w2c_n)
+    against over a wide baseline, or None: the longest baseline, at least WIDE_MIN_GAIN x
+    ``baseline_ref`` (e.g. the nearest keyframe's), within WIDE_MAX_ROTATION_DEG of rotation."""
+    best, best_b = None, WIDE_MIN_GAIN * baseline_ref
     for i, c2w in candidates.items():
         T = w2c_n @ c2w
         angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
