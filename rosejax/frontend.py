@@ -41,6 +41,8 @@ from rosejax.geometry.twoview import (
     fundamental_from_pose,
     triangulate_flow,
 )
+from rosejax.geometry.warp import backproject
+from rosejax.lie import rotation_angle_deg
 
 #: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates)
 PNP_STRIDE: int = 4
@@ -152,8 +154,7 @@ def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.nd
     d_tri = np.asarray(d_tri)
     ok = np.asarray(front) & np.isfinite(d_tri) & (d_tri > 0) & (conf > 0)
     centre = T_xn[:3, 3]  # camera x's centre in n's frame
-    grid = flowmod.pixel_grid(h, w)
-    ray = np.stack([(grid[..., 0] - K[0, 2]) / K[0, 0], (grid[..., 1] - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+    ray = np.asarray(backproject(flowmod.pixel_grid(h, w), np.ones((h, w), np.float32), K), np.float64)
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
     b_perp = np.linalg.norm(centre - (ray @ centre)[..., None] * ray, axis=-1)
     info = np.where(ok, conf * np.square(b_perp / np.deg2rad(ANGLE_REF_DEG)), 0.0)
@@ -200,9 +201,8 @@ def wide_partner(w2c_n: np.ndarray, candidates: dict[int, np.ndarray], baseline_
     best, best_b = None, WIDE_MIN_GAIN * baseline_ref
     for i, c2w in candidates.items():
         T = w2c_n @ c2w
-        angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
         b = float(np.linalg.norm(T[:3, 3]))
-        if angle <= WIDE_MAX_ROTATION_DEG and b > best_b:
+        if float(rotation_angle_deg(T[:3, :3])) <= WIDE_MAX_ROTATION_DEG and b > best_b:
             best, best_b = i, b
     return best
 

@@ -790,16 +790,17 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         Kf = np.asarray(cam_final.K, np.float64)
         poses = {k: kf_c2w[s_] for s_, k in enumerate(keyframes)}
         fdim = pool.gaussians.features.shape[1]
+        kf_rgb = lambda j: np.rint(kf_store[slot[j]][0] * 255).astype(np.uint8)  # noqa: E731 (stored as u8 / 255)
         seeds, used = [], 0
-        for k, w2c_k, d_map, _ in list(_map_views(keyframes, poses, pool, cam_final)):
+        for k, w2c_k, d_map, _ in _map_views(keyframes, poses, pool, cam_final):
             others = {j: c for j, c in poses.items() if j != k}
             nearest = min(float(np.linalg.norm((w2c_k @ c)[:3, 3])) for c in others.values())
             x = frontend.wide_partner(w2c_k, others, nearest)
-            rgb_k, rgb_x = cache.rgb(k), cache.rgb(x) if x is not None else None
-            if rgb_k is None or rgb_x is None:
+            if x is None:
                 continue
             used += 1
-            d_wide, _ = frontend.wide_baseline_depth(rgb_k, rgb_x, w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
+            rgb_k = kf_rgb(k)
+            d_wide, _ = frontend.wide_baseline_depth(rgb_k, kf_rgb(x), w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
                                                      dis=dis, static_x=kf_store[slot[x]][3] > 0.5)
             g = seed_where_depth_is_off(rgb_k, d_wide, d_map, kf_store[slot[k]][3] > 0.5, poses[k], Kf,
                                         float(cfg["refine"]["reseed_depth_diff"]), int(cfg["mapping"]["seed_stride"]), fdim)
