@@ -1,7 +1,7 @@
 """Motion masks alone, fed an ideal static map: fast iteration on rosejax.masks without SLAM.
 
     python benchmarks/bench_masks.py DYN_SEQ STATIC_SEQ RUN_DIR RENDER_DIR [--frames N]
-                                     [--keyframe-every K] [key=value ...]
+                                     [--keyframe-every K] [--render] [key=value ...]
 
 The masker runs over DYN_SEQ (with GT masks) using, for each frame, the pose and the rendered
 depth of the same-timestamp frame of STATIC_SEQ from a finished run on it: RUN_DIR is
@@ -10,6 +10,11 @@ depth of the same-timestamp frame of STATIC_SEQ from a finished run on it: RUN_D
 against a clean teddy run): the map contains no walker, the poses are self-consistent. Every
 K-th frame becomes a long-term keyframe candidate. key=value pairs override MaskConfig fields.
 Prints mean / pooled IoU, precision, recall and the median mask milliseconds per frame.
+
+``--render``: the mask step as the pipeline runs it. The map (RUN_DIR/gaussians.ply) is rendered
+at each pose for its depth and colour (``rosejax.pipeline._map_view``, at masks.map_scale of the
+working size: override it as ``map_scale=1``), and the time per frame
+includes the render; the render alone is reported too. RENDER_DIR is not read then.
 """
 
 from __future__ import annotations
@@ -17,13 +22,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from rosejax.eval.masks import sequence_mask_metrics
-from rosejax.io import open_sequence, read_tum_trajectory
+from rosejax.io import open_sequence, read_calibration, read_tum_trajectory
 from rosejax.masks import MaskConfig, MotionMasker
 
 
@@ -35,6 +41,7 @@ def main() -> int:
     ap.add_argument("renders")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--keyframe-every", type=int, default=6)
+    ap.add_argument("--render", action="store_true", help="render the run's map per frame (see above)")
     ap.add_argument("overrides", nargs="*", help="MaskConfig field=value")
     args = ap.parse_args()
     kw = {}
@@ -51,6 +58,8 @@ def main() -> int:
     cts = np.asarray(clean.timestamps)
     c = seq.calibration
     K = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]])
+    if args.render:
+        return _with_render(args, cfg, seq, clean, traj, cts, K, size)
     masker = MotionMasker(K, size, cfg)
     n = min(len(seq), args.frames)
     ms = []
@@ -64,11 +73,54 @@ def main() -> int:
         ms.append(masker(t, rgb, w2c, depth).stats["ms"])
         if t % args.keyframe_every == 0:
             masker.add_keyframe(t, rgb, depth, w2c)
+    _report(masker, seq, n, ms, kw)
+    return 0
+
+
+def _report(masker, seq, n, ms, kw, label=""):
     preds = [masker.masks[i] for i in range(n)]
     gts = [g if (g := seq.load_mask(i)) is not None else np.zeros_like(preds[0]) for i in range(n)]
     r = sequence_mask_metrics(preds, gts)
-    print({k: round(v, 3) for k, v in r.items() if k.startswith(("mean", "pooled"))},
+    print(label + str({k: round(v, 3) for k, v in r.items() if k.startswith(("mean", "pooled"))}),
           f"mask {np.median(ms[5:]):.0f} ms/frame (median)", kw)
+
+
+def _with_render(args, cfg, seq, clean, traj, cts, K, size) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from rosejax.pipeline import _map_view, mask_camera
+    from rosejax.ply import read_gaussians_ply
+    from rosejax.render import capacity_for, required_capacity
+    from rosejax.state import GaussianPool
+    from rosejax.types import Camera
+
+    g = read_gaussians_ply(Path(args.run) / "gaussians.ply")
+    n_g = int(g.means.shape[0])
+    pool = GaussianPool(g, jnp.ones(n_g, bool), jnp.full(n_g, -1, jnp.int32))
+    c = read_calibration(Path(args.run) / "intrinsics.json").scaled(*size)
+    cam = mask_camera(Camera(c.fx, c.fy, c.cx, c.cy, size[0], size[1]), cfg)  # masks.map_scale
+    n = min(len(seq), args.frames)
+    poses = []
+    for t in range(n):
+        j = int(np.argmin(np.abs(cts - seq.timestamps[t])))
+        poses.append(np.linalg.inv(traj.c2w[int(np.argmin(np.abs(traj.timestamps - cts[j])))]))
+    w2cs = [jnp.asarray(T, jnp.float32) for T in poses]
+    cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, cam), T, cam)) for T in w2cs[::10]))
+    jax.block_until_ready(_map_view(pool, w2cs[0], cam, cap))  # compile outside the timings
+    masker = MotionMasker(K, size, cfg)
+    ms, render_ms = [], []
+    for t in range(n):
+        rgb, w2c = seq.load_rgb(t), poses[t]
+        t0 = time.perf_counter()
+        d, col, _ = (np.asarray(x) for x in _map_view(pool, w2cs[t], cam, cap))
+        render_ms.append(1000 * (time.perf_counter() - t0))
+        masker(t, rgb, w2c, d, col.astype(np.uint8))
+        ms.append(1000 * (time.perf_counter() - t0))
+        if t % args.keyframe_every == 0:
+            masker.add_keyframe(t, rgb, d, w2c)
+    print(f"map: {n_g} Gaussians at {cam.width}x{cam.height}, render {np.median(render_ms[5:]):.0f} ms/frame (median)")
+    _report(masker, seq, n, ms, {}, label="render + mask: ")
     return 0
 
 

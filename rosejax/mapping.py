@@ -45,14 +45,17 @@ class MappingConfig:
         return {f.name: getattr(self, f"lr_{f.name}") for f in dataclasses.fields(Gaussians)}
 
 
-def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int = 1) -> Gaussians:
+def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int = 1,
+                    features=None) -> Gaussians:
     """One isotropic Gaussian per stride x stride block of valid pixels, on the depth surface.
 
     rgb (T, H, W, 3) uint8; depth (T, H, W) metres; invalid (T, H, W) bool (e.g. the motion
-    mask: no Gaussian is spawned there); c2w (T, 4, 4); K (3, 3).
+    mask: no Gaussian is spawned there); c2w (T, 4, 4); K (3, 3). features (T, H, W, feature_dim)
+    or None: the Gaussians' semantic features start at their pixel's (else at 0, for a fit that
+    has the feature term to bring them there).
     """
-    pts, cols, sizes = [], [], []
-    for img, dep, bad, pose in zip(rgb, depth, invalid, c2w):
+    pts, cols, sizes, feats = [], [], [], []
+    for i, (img, dep, bad, pose) in enumerate(zip(rgb, depth, invalid, c2w)):
         v, u = np.mgrid[stride // 2 : img.shape[0] : stride, stride // 2 : img.shape[1] : stride]
         keep = ~bad[v, u] & (dep[v, u] > 0) & np.isfinite(dep[v, u])
         u, v = u[keep], v[keep]
@@ -61,7 +64,8 @@ def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int =
         pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
         cols.append(img[v, u] / 255.0)
         sizes.append(z / K[0, 0] * stride * SEED_SIZE_FACTOR)
-    pts, cols, sizes = map(np.concatenate, (pts, cols, sizes))
+        feats.append(np.zeros((len(z), feature_dim)) if features is None else features[i][v, u])
+    pts, cols, sizes, feats = map(np.concatenate, (pts, cols, sizes, feats))
     n = len(pts)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return Gaussians(
@@ -70,19 +74,26 @@ def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int =
         quats=f32(np.tile([1.0, 0, 0, 0], (n, 1))),
         opacity_logits=f32(np.full(n, SEED_OPACITY_LOGIT)),
         colors=f32(cols),
-        features=f32(np.zeros((n, feature_dim))),
+        features=f32(feats),
     )
 
 
-def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tolerance: float, stride: int,
-                            feature_dim: int = 1) -> Gaussians:
-    """Gaussians on ``depth`` (H, W; 0: none) where the map's surface ``map_depth`` (H, W; 0: the
-    map is transparent) is further than ``tolerance`` (relative, in log depth) from it, on static
-    pixels (``static`` (H, W) bool). rgb (H, W, 3) uint8; c2w (4, 4); K (3, 3)."""
+def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
+    """(H, W) bool: static pixels (``static`` (H, W) bool) where the map's surface ``map_depth``
+    (H, W; 0: the map is transparent) is further than ``tolerance`` (relative, in log depth) from
+    ``depth`` (H, W; 0: none)."""
     tol = np.log1p(tolerance)
-    off = ((depth > 0) & (map_depth > 0) & static
-           & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
-    return seed_from_depth(rgb[None], depth[None], ~off[None], c2w[None], K, stride, feature_dim)
+    return ((depth > 0) & (map_depth > 0) & static
+            & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
+
+
+def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tolerance: float, stride: int,
+                            feature_dim: int = 1, features=None) -> Gaussians:
+    """Gaussians on ``depth`` where :func:`depth_is_off`. rgb (H, W, 3) uint8; c2w (4, 4);
+    K (3, 3); features (H, W, feature_dim) or None (see :func:`seed_from_depth`)."""
+    off = depth_is_off(depth, map_depth, static, tolerance)
+    return seed_from_depth(rgb[None], depth[None], ~off[None], c2w[None], K, stride, feature_dim,
+                           None if features is None else features[None])
 
 
 def concat(a: Gaussians, b: Gaussians) -> Gaussians:

@@ -63,9 +63,10 @@ REFERENCE_WIDTH: int = 320
 OVERLAP_SUBSAMPLE: int = 4
 #: correspondences handed to RANSAC per flow (speed; F has 7 degrees of freedom)
 F_MAX_POINTS: int = 500
-#: robust estimator of F for the masks: USAC_FAST kept the most inliers of OpenCV's estimators on
-#: teddy_walker_dev flows and takes ~40 % of MAGSAC's time (5 fits per frame)
-F_METHOD: int = cv2.USAC_FAST
+#: robust estimator of F for the masks (5 fits per frame): OpenCV's classic RANSAC. Measured on
+#: teddy_walker_dev (bench_masks.py, 100 frames): 0.5-0.7 ms per fit against USAC_FAST's 2.3-3.1
+#: (which keeps more inliers), mean IoU 0.738 vs 0.738 on one map and 0.587 vs 0.553 on another
+F_METHOD: int = cv2.FM_RANSAC
 #: a flow correspondence enters the F fit only above this forward-backward confidence
 F_MIN_CONFIDENCE: float = 0.3
 #: a large rigid residual counts only where the flow's forward-backward error is below this
@@ -157,6 +158,9 @@ class MaskConfig:
     #: ... and only where the frame's colour disagrees with the rigid warp of the reference by
     #: this many standard deviations of the grey image (kills the flow's halo around movers)
     photo_th: float = 0.3
+    #: the pipeline renders the static map for these tests at this fraction of the working size
+    #: (the masker takes the map's depth and colour at any size and resizes them)
+    map_scale: float = 0.5
     #: ... but not where a static point whose inverse depth differs from the map's by at most
     #: this fraction explains the flow (0: off)
     depth_tolerance: float = 0.0
@@ -187,6 +191,7 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(np.isfinite(cfg.seg_band_px) and 1.0 <= cfg.seg_band_px <= 200.0, "seg_band_px", "pixels in [1, 200]")
     need(np.isfinite(cfg.seg_scale) and 0.1 <= cfg.seg_scale <= 1.0, "seg_scale", "a fraction in [0.1, 1]")
     need(1 <= cfg.seg_iters <= 10, "seg_iters", "an integer in 1..10")
+    need(np.isfinite(cfg.map_scale) and 0.1 <= cfg.map_scale <= 1.0, "map_scale", "a fraction in [0.1, 1]")
     need(8 <= cfg.n_segments <= 5000, "n_segments", "an integer in 8..5000")
     need(0.0 < cfg.seg_fraction <= 1.0, "seg_fraction", "a fraction in (0, 1]")
     need(0.0 < cfg.track_fraction <= 1.0, "track_fraction", "a fraction in (0, 1]")
@@ -228,7 +233,8 @@ def rigid_residual(flow: Float[Array, "H W 2"], depth: Float[Array, "H W"], K: F
     h, w = depth.shape
     uv = pixel_grid(h, w, flow.dtype)
     target, z = transfer_pixels(uv, jnp.where(depth > 0, depth, 1.0), K, K, T_rt)
-    err = jnp.linalg.norm(target - (uv + flow), axis=-1)
+    # per component (no (H, W, 2) difference array): XLA's CPU code fuses it
+    err = jnp.hypot(target[..., 0] - uv[..., 0] - flow[..., 0], target[..., 1] - uv[..., 1] - flow[..., 1])
     return jnp.where((depth > 0) & (z > 0), err, jnp.inf)
 
 
@@ -717,10 +723,16 @@ class MotionMasker:
 
     def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
                  map_rgb: np.ndarray | None = None) -> MaskResult:
-        """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (H, W) of the static map
-        at t, 0 = unknown, or None; map_rgb (H, W, 3) uint8 its colour, where depth > 0)."""
+        """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (h, w) of the static map
+        at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0). A map
+        view of another size than the frame's is resized to it (depth: nearest, so that the
+        map's edges and holes stay where they are)."""
         cfg = self.cfg
         t0 = time.perf_counter()
+        if depth is not None and depth.shape != (self.h, self.w):
+            depth = cv2.resize(np.asarray(depth, np.float32), (self.w, self.h), interpolation=cv2.INTER_NEAREST)
+        if map_rgb is not None and map_rgb.shape[:2] != (self.h, self.w):
+            map_rgb = cv2.resize(map_rgb, (self.w, self.h), interpolation=cv2.INTER_LINEAR)
         blank = np.zeros((self.h, self.w), bool)
         if not cfg.enabled:
             self.masks[t] = blank

@@ -33,7 +33,7 @@ from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
-from rosejax.mapping import seed_where_depth_is_off
+from rosejax.mapping import depth_is_off, seed_where_depth_is_off
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
@@ -308,6 +308,12 @@ def _map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
     return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0), out.overflow
 
 
+def mask_camera(camera: Camera, mcfg: MaskConfig) -> Camera:
+    """The camera at masks.map_scale of the working size: the map view the masks test against."""
+    s = float(mcfg.map_scale)
+    return camera if s == 1.0 else camera.scaled(max(8, round(camera.width * s)), max(8, round(camera.height * s)))
+
+
 def _map_views(frames, c2w: np.ndarray, pool: GaussianPool, camera: Camera):
     """(t, w2c (4, 4) float64, map depth, map colour uint8) of the map at each frame's pose."""
     poses = [jnp.asarray(_invert(c2w[t]), jnp.float32) for t in frames]
@@ -332,7 +338,7 @@ def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPo
     ``rgb_of(t)``: frame t at the working size (None: unreadable, skipped). -> {frame: mask}."""
     masker = MotionMasker(np.asarray(camera.K, np.float64), (camera.width, camera.height), mcfg)
     kf = set(int(k) for k in keyframes)
-    for t, w2c, d, c in _map_views(frames, c2w, pool, camera):
+    for t, w2c, d, c in _map_views(frames, c2w, pool, mask_camera(camera, mcfg)):
         rgb = rgb_of(t)
         if rgb is None:
             continue
@@ -445,6 +451,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     K = np.asarray(camera.K, np.float64)
     mcfg = mask_config(cfg)
     masker = MotionMasker(K, (w, h), mcfg)
+    cam_mask = mask_camera(camera, mcfg)
     mask_log: list[dict] = []
     dis = flowmod.make_dis(cfg["flow"]["preset"])
     px = w / REFERENCE_WIDTH
@@ -486,12 +493,17 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     provider, ae, feature_dim = _semantic_model(seq, cfg, cache, first, log)
     timings["features"] = time.perf_counter() - t0
 
-    def semantic_target(i, rgb):
+    def encoded_features(i, rgb):
+        """(h, w, d_sem) the provider's features of frame i through the frozen encoder (None: no provider)."""
         if provider is None:
             return None
+        return np.asarray(encode_map(ae, jnp.asarray(provider(rgb, i, seq.stems[i])), (w, h)))
+
+    def semantic_target(i, rgb):
         t1 = time.perf_counter()
-        z = np.asarray(encode_map(ae, jnp.asarray(provider(rgb, i, seq.stems[i])), (w, h)))
-        frame_ms["features"].append(1000 * (time.perf_counter() - t1))
+        z = encoded_features(i, rgb)
+        if z is not None:
+            frame_ms["features"].append(1000 * (time.perf_counter() - t1))
         return z
 
     state = init_state(camera, n, int(cfg["keyframes"]["ring_size"]), feature_dim=feature_dim,
@@ -533,9 +545,14 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         t0 = time.perf_counter()
         d_map = c_map = None
         if mcfg.enabled and int(jnp.sum(state.pool.active)) > 0:
-            d_map, c_map, _ = (np.asarray(x) for x in _map_view(state.pool, jnp.asarray(w2c_guess, jnp.float32),
-                                                             camera, stepper.params.capacity))
-            c_map = c_map.astype(np.uint8)
+            # at masks.map_scale of the working size (the masker resizes it): the intersection
+            # buffer shrinks with the area, so does the render's cost
+            cap = capacity_for(int(stepper.params.capacity * (cam_mask.width / camera.width) ** 2))
+            w2c = jnp.asarray(w2c_guess, jnp.float32)
+            d_map, c_map, over = _map_view(state.pool, w2c, cam_mask, cap)
+            if bool(over):
+                d_map, c_map, _ = _map_view(state.pool, w2c, cam_mask, stepper.params.capacity)
+            d_map, c_map = np.asarray(d_map), np.asarray(c_map).astype(np.uint8)
         res = masker(t, rgb, w2c_guess, d_map, c_map)
         res.stats["ms"] = 1000 * (time.perf_counter() - t0)
         frame_ms["mask"].append(res.stats["ms"])
@@ -802,8 +819,13 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             rgb_k = kf_rgb(k)
             d_wide, _ = frontend.wide_baseline_depth(rgb_k, kf_rgb(x), w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
                                                      dis=dis, static_x=kf_store[slot[x]][3] > 0.5)
-            g = seed_where_depth_is_off(rgb_k, d_wide, d_map, kf_store[slot[k]][3] > 0.5, poses[k], Kf,
-                                        float(cfg["refine"]["reseed_depth_diff"]), int(cfg["mapping"]["seed_stride"]), fdim)
+            static_k, tol = kf_store[slot[k]][3] > 0.5, float(cfg["refine"]["reseed_depth_diff"])
+            if not depth_is_off(d_wide, d_map, static_k, tol).any():
+                continue
+            # the final fit has no feature term: the new Gaussians take their pixel's semantic
+            # features (the keyframe's mapping target, recomputed: ~0.2 s with DINOv2)
+            g = seed_where_depth_is_off(rgb_k, d_wide, d_map, static_k, poses[k], Kf, tol,
+                                        int(cfg["mapping"]["seed_stride"]), fdim, encoded_features(k, rgb_k))
             if g.count:
                 seeds.append((k, g))
         n_new = 0

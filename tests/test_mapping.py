@@ -167,6 +167,12 @@ def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
     np.testing.assert_allclose(cam[:, 2], 4.0, rtol=1e-6)  # on the new depth, in the camera's frame
     u = cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2]
     assert u.min() >= 4 and u.max() < w // 2
+    np.testing.assert_array_equal(np.asarray(g.features), 0.0)  # no features given: zero, (count, 3)
     assert np.asarray(g.features).shape == (g.count, 3)
+    # given the frame's features, each Gaussian takes its pixel's
+    feats = np.random.default_rng(0).normal(size=(h, w, 3)).astype(np.float32)
+    gf = seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, 0.3, 2, 3, feats)
+    v = np.rint(cam[:, 1] / cam[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+    np.testing.assert_allclose(np.asarray(gf.features), feats[v, np.rint(u).astype(int)], rtol=1e-6)
     none = seed_where_depth_is_off(rgb, depth, np.full((h, w), 4.4, np.float32), static, c2w, K, 0.3, 2, 3)
     assert none.count == 0

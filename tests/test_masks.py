@@ -206,7 +206,8 @@ def test_config_validation():
         masks.validate_mask_config(masks.MaskConfig(e_th_px=-1.0))
     with pytest.raises(InputError, match="masks.segments"):
         masks.validate_mask_config(masks.MaskConfig(segments="sam"))
-    for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan"))):
+    for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan")),
+                     ("map_scale", 0.0), ("map_scale", float("nan"))):
         with pytest.raises(InputError, match=f"masks.{key}"):
             masks.validate_mask_config(masks.MaskConfig(**{key: bad}))
 
@@ -288,6 +289,25 @@ def test_masker_finds_a_mover_and_spares_the_static_wall():
     # with every cue off nothing is masked
     off = _run(K, frames, poses, depths, enabled=False)
     assert not any(v.any() for v in off.masks.values())
+
+
+def test_masker_takes_a_half_size_map_view():
+    """The pipeline renders the map at masks.map_scale of the frame's size: the masker resizes
+    its depth (nearest) and colour to the frame's, and still finds the mover."""
+    K, frames, poses, depths, gts = _scene(12, mover_start=0, speed_px=2.0)
+    half = [cv2.resize(d, (W // 2, H // 2), interpolation=cv2.INTER_AREA) for d in depths]
+    small, full = masks.MotionMasker(K, (W, H), masks.MaskConfig()), masks.MotionMasker(K, (W, H), masks.MaskConfig())
+    for t, (im, T, d) in enumerate(zip(frames, poses, half)):
+        im_half = cv2.resize(im, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+        small(t, im, T, d, im_half)
+        full(t, im, T, cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST),
+             cv2.resize(im_half, (W, H), interpolation=cv2.INTER_LINEAR))
+        if t % 4 == 0:
+            small.add_keyframe(t, im, depths[t], T)
+            full.add_keyframe(t, im, depths[t], T)
+    for t in range(12):
+        np.testing.assert_array_equal(small.masks[t], full.masks[t])
+    assert np.mean([_iou(small.masks[t], gts[t]) for t in range(6, 12)]) > 0.6
 
 
 def test_masker_backfills_a_long_term_mover():

@@ -41,6 +41,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   rigid_px: 2.0           # residual threshold: max(rigid_px, rigid_factor x median residual)
   rigid_factor: 3.0
   photo_th: 0.3           # ... and its colour disagrees with the rigid warp by this many grey std
+  map_scale: 0.5          # the map is rendered for these tests at this fraction of the working size
   depth_tolerance: 0.0    # > 0: ... and no static point within this inverse-depth fraction of the map's explains it (measured worse: off)
   reveal: true            # pixels the long-term keyframe saw as static background are not motion
   segments: graphcut      # M_seg: graphcut (whole objects by a colour graph cut seeded by the mask), superpixel or none

@@ -76,8 +76,24 @@ def transform(T: Float[Array, "4 4"], points: Float[Array, "... 3"]) -> Float[Ar
 def transfer_pixels(uv_i: Float[Array, "... 2"], depth_i: Float[Array, "..."],
                     K_i: Float[Array, "3 3"], K_j: Float[Array, "3 3"], T_ji: Float[Array, "4 4"]
                     ) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
-    """Eq. 5 for arbitrary pixels: (u, v) in view i with depth -> ((u, v) in view j, depth_j)."""
-    return project(transform(T_ji, backproject(uv_i, depth_i, K_i)), K_j)
+    """Eq. 5 for arbitrary pixels: (u, v) in view i with depth -> ((u, v) in view j, depth_j).
+
+    ``project(transform(T_ji, backproject(uv_i, depth_i, K_i)), K_j)``, written out per component:
+    the stacked (..., 3) intermediates made XLA's CPU code ~2x slower on dense images (measured:
+    the masks' rigid residual of 5 flows at 320x240, see tests/test_warp.py for the equality)."""
+    u, v, d = uv_i[..., 0], uv_i[..., 1], depth_i
+    y = (v - K_i[1, 2]) / K_i[1, 1]
+    x = (u - K_i[0, 2] - K_i[0, 1] * y) / K_i[0, 0]
+    X, Y = x * d, y * d
+    R, t = T_ji[:3, :3], T_ji[:3, 3]
+    Xj = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * d + t[0]
+    Yj = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * d + t[1]
+    Zj = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * d + t[2]
+    zs = jnp.maximum(Zj, MIN_DEPTH)
+    a, b, c = Xj / zs, Yj / zs, Zj / zs
+    uj = K_j[0, 0] * a + K_j[0, 1] * b + K_j[0, 2] * c
+    vj = K_j[1, 0] * a + K_j[1, 1] * b + K_j[1, 2] * c
+    return jnp.stack([uj, vj], axis=-1), Zj
 
 
 def inside_image(uv: Float[Array, "... 2"], size: tuple[int, int]) -> Bool[Array, "..."]:
