@@ -63,10 +63,11 @@ REFERENCE_WIDTH: int = 320
 OVERLAP_SUBSAMPLE: int = 4
 #: correspondences handed to RANSAC per flow (speed; F has 7 degrees of freedom)
 F_MAX_POINTS: int = 500
-#: robust estimator of F for the masks (5 fits per frame): OpenCV's classic RANSAC. Measured on
-#: teddy_walker_dev (bench_masks.py, 100 frames): 0.5-0.7 ms per fit against USAC_FAST's 2.3-3.1
-#: (which keeps more inliers), mean IoU 0.738 vs 0.738 on one map and 0.587 vs 0.553 on another
-F_METHOD: int = cv2.FM_RANSAC
+#: robust estimators of F for the masks (masks.f_method; 5 fits per frame). Measured on
+#: teddy_walker_dev (bench_masks.py, 100 frames): classic RANSAC 0.5-0.7 ms per fit against
+#: USAC_FAST's 2.3-3.1, mean IoU 0.738 vs 0.738 on one map and 0.587 vs 0.553 on another; on the
+#: synthetic `moved` preset RANSAC's masks gave a worse ATE (see README)
+F_METHODS: dict[str, int] = {"ransac": cv2.FM_RANSAC, "usac_fast": cv2.USAC_FAST, "magsac": cv2.USAC_MAGSAC}
 #: a flow correspondence enters the F fit only above this forward-backward confidence
 F_MIN_CONFIDENCE: float = 0.3
 #: a large rigid residual counts only where the flow's forward-backward error is below this
@@ -170,6 +171,8 @@ class MaskConfig:
     min_region: float = 0.002
     #: dilate the final mask by this many pixels (at 320 wide): flow blurs object borders
     dilate_px: int = 1
+    #: robust estimator of each reference's fundamental matrix (F_METHODS)
+    f_method: str = "usac_fast"
     #: OpenCV DIS preset for the mask flows
     flow_preset: str = "fast"
     #: propagate new movers backward through earlier frames (the long-term case) ...
@@ -200,6 +203,7 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(0.0 <= cfg.min_region < 0.5, "min_region", "a fraction of the image in [0, 0.5)")
     need(0 <= cfg.dilate_px <= 32, "dilate_px", "an integer in 0..32")
     need(cfg.flow_preset in flowmod.PRESETS, "flow_preset", ", ".join(flowmod.PRESETS))
+    need(cfg.f_method in F_METHODS, "f_method", ", ".join(F_METHODS))
 
 
 # --- pure JAX kernels --------------------------------------------------------------------------
@@ -679,7 +683,7 @@ class MotionMasker:
             fl = flowmod.flow_with_check(rgb, im, preset=cfg.flow_preset, dis=self.dis)
             try:
                 res = epipolar.estimate_fundamental(fl.flow, fl.confidence, min_confidence=F_MIN_CONFIDENCE,
-                                                    max_points=F_MAX_POINTS, method=F_METHOD)
+                                                    max_points=F_MAX_POINTS, method=F_METHODS[cfg.f_method])
                 F, good = res.F, True
             except (InputError, cv2.error):  # no camera motion or no consistent flow: no evidence from it
                 F, good = np.eye(3), False

@@ -207,7 +207,7 @@ def test_config_validation():
     with pytest.raises(InputError, match="masks.segments"):
         masks.validate_mask_config(masks.MaskConfig(segments="sam"))
     for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan")),
-                     ("map_scale", 0.0), ("map_scale", float("nan"))):
+                     ("map_scale", 0.0), ("map_scale", float("nan")), ("f_method", "lmeds")):
         with pytest.raises(InputError, match=f"masks.{key}"):
             masks.validate_mask_config(masks.MaskConfig(**{key: bad}))
 

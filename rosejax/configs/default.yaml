@@ -57,6 +57,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   min_region: 0.002       # evidence regions below this fraction of the image are noise
   dilate_px: 1
   flow_preset: fast
+  f_method: usac_fast     # F per reference: usac_fast, ransac (OpenCV classic: ~15 ms per frame faster, worse ATE on `moved`) or magsac
   backfill: true          # a new mover's mask is carried back through earlier frames (long-term case)
   max_backfill: 120
 keyframes:
