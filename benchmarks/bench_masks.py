@@ -12,7 +12,7 @@ K-th frame becomes a long-term keyframe candidate. key=value pairs override Mask
 Prints mean / pooled IoU, precision, recall and the median mask milliseconds per frame.
 
 ``--render``: the mask step as the pipeline runs it. The map (RUN_DIR/gaussians.ply) is rendered
-at each pose for its depth and colour (``rosejax.pipeline._map_view``, at masks.map_scale of the
+at each pose for its depth and colour (``rosejax.pipeline._map_views``, at masks.map_scale of the
 working size: override it as ``map_scale=1``), and the time per frame
 includes the render; the render alone is reported too. RENDER_DIR is not read then.
 """
@@ -86,12 +86,10 @@ def _report(masker, seq, n, ms, kw, label=""):
 
 
 def _with_render(args, cfg, seq, clean, traj, cts, K, size) -> int:
-    import jax
     import jax.numpy as jnp
 
-    from rosejax.pipeline import _map_view, mask_camera
+    from rosejax.pipeline import _map_views, mask_camera
     from rosejax.ply import read_gaussians_ply
-    from rosejax.render import capacity_for, required_capacity
     from rosejax.state import GaussianPool
     from rosejax.types import Camera
 
@@ -101,22 +99,23 @@ def _with_render(args, cfg, seq, clean, traj, cts, K, size) -> int:
     c = read_calibration(Path(args.run) / "intrinsics.json").scaled(*size)
     cam = mask_camera(Camera(c.fx, c.fy, c.cx, c.cy, size[0], size[1]), cfg)  # masks.map_scale
     n = min(len(seq), args.frames)
-    poses = []
+    c2w = []
     for t in range(n):
         j = int(np.argmin(np.abs(cts - seq.timestamps[t])))
-        poses.append(np.linalg.inv(traj.c2w[int(np.argmin(np.abs(traj.timestamps - cts[j])))]))
-    w2cs = [jnp.asarray(T, jnp.float32) for T in poses]
-    cap = capacity_for(2 * max(int(required_capacity(pool.renderable(T, cam), T, cam)) for T in w2cs[::10]))
-    jax.block_until_ready(_map_view(pool, w2cs[0], cam, cap))  # compile outside the timings
+        c2w.append(traj.c2w[int(np.argmin(np.abs(traj.timestamps - cts[j])))])
+    # the pipeline's own view loop (capacity sizing, overflow retry); the first view compiles,
+    # so the medians skip the first frames
+    views = _map_views(range(n), np.stack(c2w), pool, cam)
     masker = MotionMasker(K, size, cfg)
     ms, render_ms = [], []
-    for t in range(n):
-        rgb, w2c = seq.load_rgb(t), poses[t]
+    for _ in range(n):
         t0 = time.perf_counter()
-        d, col, _ = (np.asarray(x) for x in _map_view(pool, w2cs[t], cam, cap))
+        t, w2c, d, col = next(views)
         render_ms.append(1000 * (time.perf_counter() - t0))
-        masker(t, rgb, w2c, d, col.astype(np.uint8))
-        ms.append(1000 * (time.perf_counter() - t0))
+        rgb = seq.load_rgb(t)
+        t1 = time.perf_counter()
+        masker(t, rgb, w2c, d, col)
+        ms.append(render_ms[-1] + 1000 * (time.perf_counter() - t1))  # image decode not counted
         if t % args.keyframe_every == 0:
             masker.add_keyframe(t, rgb, d, w2c)
     print(f"map: {n_g} Gaussians at {cam.width}x{cam.height}, render {np.median(render_ms[5:]):.0f} ms/frame (median)")

@@ -33,7 +33,7 @@ from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
-from rosejax.mapping import depth_is_off, seed_where_depth_is_off
+from rosejax.mapping import depth_is_off, seed_from_depth
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
@@ -820,12 +820,14 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             d_wide, _ = frontend.wide_baseline_depth(rgb_k, kf_rgb(x), w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
                                                      dis=dis, static_x=kf_store[slot[x]][3] > 0.5)
             static_k, tol = kf_store[slot[k]][3] > 0.5, float(cfg["refine"]["reseed_depth_diff"])
-            if not depth_is_off(d_wide, d_map, static_k, tol).any():
+            off = depth_is_off(d_wide, d_map, static_k, tol)
+            if not off.any():
                 continue
             # the final fit has no feature term: the new Gaussians take their pixel's semantic
             # features (the keyframe's mapping target, recomputed: ~0.2 s with DINOv2)
-            g = seed_where_depth_is_off(rgb_k, d_wide, d_map, static_k, poses[k], Kf, tol,
-                                        int(cfg["mapping"]["seed_stride"]), fdim, encoded_features(k, rgb_k))
+            z = encoded_features(k, rgb_k)
+            g = seed_from_depth(rgb_k[None], d_wide[None], ~off[None], poses[k][None], Kf,
+                                int(cfg["mapping"]["seed_stride"]), fdim, None if z is None else z[None])
             if g.count:
                 seeds.append((k, g))
         n_new = 0
