@@ -133,6 +133,8 @@ def validate_config(cfg: dict) -> None:
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
     need(0.0 < cfg["refine"]["reseed_depth_diff"] <= 10.0, "refine.reseed_depth_diff", "a number in (0, 10]")
+    need(math.isfinite(cfg["refine"]["final_w_depth"]) and 0.0 <= cfg["refine"]["final_w_depth"] <= 100.0,
+         "refine.final_w_depth", "a weight in [0, 100]")
     for key in ("remask_iters", "final_iters"):
         need(isinstance(cfg["refine"][key], int) and cfg["refine"][key] >= 0, f"refine.{key}", "iterations >= 0")
     need(0 <= cfg["refine"]["opacity_reset"] < 1, "refine.opacity_reset", "an opacity in [0, 1) (0: off)")
@@ -747,14 +749,16 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     refine_views = [0]  # frames the last refinement fitted (for the log)
     view_rgb: dict[int, np.ndarray | None] = {}  # non-keyframe views, uint8, kept across the refinements
 
-    def refine(pool, kf_c2w, cam, iters, seed, masks, reset):
+    def refine(pool, kf_c2w, cam, iters, seed, masks, reset, final=False):
         """The photometric refinement over the keyframes and (refine.views: all) the other tracked
         frames: the keyframes bring their pseudo-depth, every frame its colour off its motion mask
         (a region a mover hid in every keyframe is filled from the frames that saw it). ``reset``:
         start with the opacity reset (the first and the last refinement: the fit needs ~600
         iterations to recover from it, so a reset before each 300-iteration round loses more than
         it gains; teddy_walker_dev, final map, 300 / 600 / 1200 iterations after a reset: 18.0 /
-        18.6 / 19.0 dB behind the walker, 17.5 dB without)."""
+        18.6 / 19.0 dB behind the walker, 17.5 dB without). ``final``: the final fit, whose
+        pseudo-depth weight is refine.final_w_depth in monocular mode (the flow pseudo-depth of the
+        far background is the least reliable; RGB-D and depth priors keep mapping.w_depth)."""
         if iters <= 0:
             return pool, kf_c2w, cam
         frames = refine_frames(keyframes, [int(t) for t in np.flatnonzero(ok)], cfg["refine"]["views"],
@@ -784,7 +788,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         refine_views[0] = len(frames)
         pool, w2c_ref, cam, _, _ = refine_global(pool, cam, views, iters, depth_scale,
                                                  dataclasses.replace(rparams, step=stepper.params,
-                                                                     opacity_reset=rparams.opacity_reset if reset else 0.0),
+                                                                     opacity_reset=rparams.opacity_reset if reset else 0.0,
+                                                                     w_depth=final_w_depth if final else None),
                                                  seed=seed, log=log)
         if rparams.refine_poses:
             c2w_ref = {t: _invert(T) for t, T in zip(frames, w2c_ref)}
@@ -840,12 +845,14 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         return pool
 
     rounds = int(cfg["refine"]["remask_rounds"]) if mcfg.enabled and cfg["refine"]["iters"] > 0 else 0
+    final_w_depth = float(cfg["refine"]["final_w_depth"]) if mode == "monocular" else None
     if cfg["refine"]["iters"] > 0:
         t0 = time.perf_counter()
         f_before = float(cam_final.fx)
         if rounds == 0:  # the first refinement is the final fit
             pool = wide_reseed(pool)
-        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0, masker.masks, True)
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0, masker.masks, True,
+                                         final=rounds == 0)
         timings["refine"] = time.perf_counter() - t0
         log(f"global refinement: {cfg['refine']['iters']} iterations over {refine_views[0]} frames "
             f"({len(keyframes)} keyframes; poses "
@@ -878,7 +885,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         iters = int(cfg["refine"]["final_iters" if last else "remask_iters"])
         if last:
             pool = wide_reseed(pool)
-        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, iters, r + 1, masks_out, last)
+        pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, iters, r + 1, masks_out, last, final=last)
         timings["remask"] += time.perf_counter() - t0
         log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "
             f"(mean dynamic {np.mean([m.mean() for m in new.values()]):.1%}), {removed} Gaussians seeded inside "

@@ -45,6 +45,8 @@ class RefineParams:
     #: ... only in a refinement of at least this many iterations: the opacities need a few hundred
     #: steps to come back (10 iterations after a reset left a 30-frame test map empty)
     reset_min_iters: int = 300
+    #: the pseudo-depth term's weight (None: the mapping step's, ``step.w_depth``)
+    w_depth: float | None = None
 
 
 class Views(eqx.Module):
@@ -133,6 +135,7 @@ def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, 
     unknowns = Unknowns(pool, jnp.zeros((n, 6), jnp.float32), jnp.float32(0.0))
     opt = make_optimizer(params, depth_scale)
     opt_state = opt.init((pool.gaussians, unknowns.xi, unknowns.log_focal))
+    w_depth = float(params.step.w_depth if params.w_depth is None else params.w_depth)
     rng = np.random.default_rng(seed)
     order = np.concatenate([rng.permutation(n) for _ in range(-(-iters // n))] + [np.zeros(0, int)])[:iters]
     cap = params.step.capacity
@@ -140,7 +143,7 @@ def refine_global(pool: GaussianPool, camera: Camera, views: Views, iters: int, 
     i = 0
     while i < iters:
         new, new_state, loss, overflow = refine_step(unknowns, opt_state, camera, views, jnp.int32(order[i]),
-                                                     capacity=cap, w_depth=params.step.w_depth, opt=opt)
+                                                     capacity=cap, w_depth=w_depth, opt=opt)
         if bool(overflow):
             cap *= 2
             continue

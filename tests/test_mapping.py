@@ -91,6 +91,28 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
     assert colour_error(fitted) < 0.5 * colour_error(pool), (colour_error(pool), colour_error(fitted))
 
 
+def test_the_refinement_depth_weight_overrides_the_mapping_one():
+    """RefineParams.w_depth: 0 fits as if the views had no depth; None uses step.w_depth, and a
+    wrong depth (twice the truth) then pulls the map away from the 0-weight fit."""
+    from rosejax.refine import RefineParams, refine_global
+    from rosejax.slam import StepParams
+    from rosejax.state import add_gaussians, empty_pool
+
+    cam, truth, views = _two_view_scene()
+    wrong = views.__class__(views.rgb, 2.0 * views.depth, views.confidence, views.static, views.w2c)
+    no_depth = views.__class__(views.rgb, jnp.zeros_like(views.depth), views.confidence, views.static, views.w2c)
+    pool = add_gaussians(empty_pool(64, 2), truth)
+
+    def means(v, w):
+        params = RefineParams(step=StepParams(w_depth=0.5), refine_poses=False, refine_focal=False,
+                              opacity_reset=0.0, w_depth=w)
+        return np.asarray(refine_global(pool, cam, v, 4, 1.0, params)[0].gaussians.means)
+
+    zero = means(wrong, 0.0)
+    np.testing.assert_allclose(zero, means(no_depth, None), atol=1e-6)
+    assert np.abs(means(wrong, None) - zero).max() > 1e-4
+
+
 def test_refinement_frames_keep_every_keyframe_and_thin_the_others_evenly():
     from rosejax.pipeline import refine_frames
 
