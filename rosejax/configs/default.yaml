@@ -121,8 +121,9 @@ refine:
   wide_reseed: true       # monocular: before the final fit, each keyframe is triangulated against a wide-baseline
                           # keyframe at the final poses and seeded where the map's depth is off (far background)
   reseed_depth_diff: 0.3  # ... by more than this, relative
-  final_w_depth: 0.05     # monocular: the flow pseudo-depth's weight in the final fit (else mapping.w_depth, 0.2);
-                          # teddy_walker_dev: 20.3 / 20.7 / 20.9 dB behind the walker at 0.2 / 0.05 / 0, map depth error 0.40 / 0.41 / 0.47
+  final_w_depth: 0.1      # monocular: the flow pseudo-depth's weight in the final fit (else mapping.w_depth, 0.2);
+                          # one teddy_walker_dev map: 20.29 / 20.48 / 20.71 / 20.90 dB behind the walker at 0.2 / 0.1 / 0.05 / 0,
+                          # depth error 0.395 / 0.397 / 0.410 / 0.474; synthetic walker depth error 0.016 at 0.2, 0.021 at 0.1, 0.028 at 0.05
   poses: false            # measured on TUM teddy: pose/focal refinement through the renderer
   focal: false            # made ATE and focal worse at this map quality (see the issue note)
   lr_rotation: 0.0002
