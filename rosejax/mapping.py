@@ -87,15 +87,6 @@ def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
             & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
 
 
-def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tolerance: float, stride: int,
-                            feature_dim: int = 1, features=None) -> Gaussians:
-    """Gaussians on ``depth`` where :func:`depth_is_off`. rgb (H, W, 3) uint8; c2w (4, 4);
-    K (3, 3); features (H, W, feature_dim) or None (see :func:`seed_from_depth`)."""
-    off = depth_is_off(depth, map_depth, static, tolerance)
-    return seed_from_depth(rgb[None], depth[None], ~off[None], c2w[None], K, stride, feature_dim,
-                           None if features is None else features[None])
-
-
 def concat(a: Gaussians, b: Gaussians) -> Gaussians:
     return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
 

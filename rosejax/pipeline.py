@@ -760,7 +760,10 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         it gains; teddy_walker_dev, final map, 300 / 600 / 1200 iterations after a reset: 18.0 /
         18.6 / 19.0 dB behind the walker, 17.5 dB without). ``final``: the final fit, whose
         pseudo-depth weight is refine.final_w_depth in monocular mode (the flow pseudo-depth of the
-        far background is the least reliable; RGB-D and depth priors keep mapping.w_depth)."""
+        far background is the least reliable; RGB-D and depth priors keep mapping.w_depth), after
+        the wide-baseline reseed."""
+        if final:
+            pool = wide_reseed(pool)
         if iters <= 0:
             return pool, kf_c2w, cam
         frames = refine_frames(keyframes, [int(t) for t in np.flatnonzero(ok)], cfg["refine"]["views"],
@@ -851,8 +854,6 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     if cfg["refine"]["iters"] > 0:
         t0 = time.perf_counter()
         f_before = float(cam_final.fx)
-        if rounds == 0:  # the first refinement is the final fit
-            pool = wide_reseed(pool)
         pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, int(cfg["refine"]["iters"]), 0, masker.masks, True,
                                          final=rounds == 0)
         timings["refine"] = time.perf_counter() - t0
@@ -885,8 +886,6 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         t1 = time.perf_counter()
         last = r == rounds - 1  # the last round's refinement is the final fit: longer, after an opacity reset
         iters = int(cfg["refine"]["final_iters" if last else "remask_iters"])
-        if last:
-            pool = wide_reseed(pool)
         pool, kf_c2w, cam_final = refine(pool, kf_c2w, cam_final, iters, r + 1, masks_out, last, final=last)
         timings["remask"] += time.perf_counter() - t0
         log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "

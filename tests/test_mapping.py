@@ -169,7 +169,12 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
 
 
 def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
-    from rosejax.mapping import seed_where_depth_is_off
+    from rosejax.mapping import depth_is_off, seed_from_depth
+
+    def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tol, stride, fdim, features=None):
+        off = depth_is_off(depth, map_depth, static, tol)  # as the pipeline's wide reseed does
+        return seed_from_depth(rgb[None], depth[None], ~off[None], c2w[None], K, stride, fdim,
+                               None if features is None else features[None])
 
     h, w = 24, 32
     K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
