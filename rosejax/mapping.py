@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Bool, Float
 
 from rosejax.geometry.warp import backproject
 from rosejax.losses import weighted_l1
@@ -85,6 +86,35 @@ def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
     tol = np.log1p(tolerance)
     return ((depth > 0) & (map_depth > 0) & static
             & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
+
+
+@jax.jit
+def in_free_space(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float[Array, "3 3"],
+                  depth: Float[Array, "H W"], margin) -> Bool[Array, " M"]:
+    """Space carving: Gaussians whose centre projects onto a pixel of the view ``w2c`` with an
+    observed depth d > 0 (``depth`` (H, W), 0: none) and lies nearer than (1 - margin) x d, i.e.
+    in the free space between the camera and the surface the view saw."""
+    h, w = depth.shape
+    p = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = jnp.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
+    u = jnp.round(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(jnp.int32)
+    v = jnp.round(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(jnp.int32)
+    inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = depth[jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)]
+    return inside & (d > 0) & (p[:, 2] < (1.0 - margin) * d)
+
+
+def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:
+    """Slow per-Gaussian reference of :func:`in_free_space` (numpy, float64)."""
+    out = np.zeros(len(means), bool)
+    for i, m in enumerate(np.asarray(means, np.float64)):
+        x, y, z = np.asarray(w2c, np.float64)[:3, :3] @ m + np.asarray(w2c, np.float64)[:3, 3]
+        if z <= 1e-6:
+            continue
+        u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))
+        if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
+            out[i] = depth[v, u] > 0 and z < (1.0 - margin) * depth[v, u]
+    return out
 
 
 def concat(a: Gaussians, b: Gaussians) -> Gaussians:

@@ -35,7 +35,7 @@ from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
-from rosejax.mapping import depth_is_off, seed_from_depth
+from rosejax.mapping import depth_is_off, in_free_space, seed_from_depth
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
@@ -135,6 +135,8 @@ def validate_config(cfg: dict) -> None:
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
     need(0.0 < cfg["refine"]["reseed_depth_diff"] <= 10.0, "refine.reseed_depth_diff", "a number in (0, 10]")
+    need(isinstance(cfg["refine"]["reseed_carve"], (int, float)) and math.isfinite(cfg["refine"]["reseed_carve"])
+         and 0.0 <= cfg["refine"]["reseed_carve"] < 1.0, "refine.reseed_carve", "a fraction in [0, 1)")
     need(math.isfinite(cfg["refine"]["final_w_depth"]) and 0.0 <= cfg["refine"]["final_w_depth"] <= 100.0,
          "refine.final_w_depth", "a weight in [0, 100]")
     for key in ("remask_iters", "final_iters"):
@@ -810,7 +812,11 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         refine.reseed_depth_diff (relative) from that depth, Gaussians are seeded on it. The online
         keyframe depth comes from neighbours a few cm apart, whose parallax of a far background is
         below the flow noise (TUM teddy: its 5 m walls came out at 0.2-0.3 x their depth, and the
-        map with them); the final fit, after its opacity reset, keeps what the views agree with."""
+        map with them); the final fit, after its opacity reset, keeps what the views agree with.
+        refine.reseed_carve > 0: then the Gaussians in the free space in front of any keyframe's
+        wide-baseline depth (nearer than 1 - reseed_carve of it) are removed: the online map's
+        far background sits at 0.2-0.8 x its depth (its seeds need a confident narrow-baseline
+        depth, and a far pixel is confident only when its flow error made it look near)"""
         if mode != "monocular" or not cfg["refine"]["wide_reseed"] or len(keyframes) < 2:
             return pool
         t0 = time.perf_counter()
@@ -818,7 +824,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         poses = {k: kf_c2w[s_] for s_, k in enumerate(keyframes)}
         fdim = pool.gaussians.features.shape[1]
         kf_rgb = lambda j: np.rint(kf_store[slot[j]][0] * 255).astype(np.uint8)  # noqa: E731 (stored as u8 / 255)
-        seeds, used = [], 0
+        seeds, used, observed = [], 0, []
+        carve = float(cfg["refine"]["reseed_carve"])
         for k, w2c_k, d_map, _ in _map_views(keyframes, poses, pool, cam_final):
             others = {j: c for j, c in poses.items() if j != k}
             nearest = min(float(np.linalg.norm((w2c_k @ c)[:3, 3])) for c in others.values())
@@ -830,6 +837,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             d_wide, _ = frontend.wide_baseline_depth(rgb_k, kf_rgb(x), w2c_k @ poses[x], Kf, preset=cfg["flow"]["preset"],
                                                      dis=dis, static_x=kf_store[slot[x]][3] > 0.5)
             static_k, tol = kf_store[slot[k]][3] > 0.5, float(cfg["refine"]["reseed_depth_diff"])
+            if carve > 0:
+                observed.append((w2c_k, np.where(static_k, d_wide, 0.0)))
             off = depth_is_off(d_wide, d_map, static_k, tol)
             if not off.any():
                 continue
@@ -844,9 +853,17 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         for k, g in seeds:
             pool = add_gaussians(pool, g, anchor=k)
             n_new += g.count
+        active = pool.active
+        K_j = jnp.asarray(Kf, jnp.float32)
+        for w2c_k, d_obs in observed:  # after the seeding: a seed in front of another view's surface goes too
+            active = active & ~in_free_space(pool.gaussians.means, jnp.asarray(w2c_k, jnp.float32), K_j,
+                                             jnp.asarray(d_obs, jnp.float32), carve)
+        n_carved = int(jnp.sum(pool.active) - jnp.sum(active))
+        pool = pool.with_active(active)
         timings["reseed"] = time.perf_counter() - t0
         log(f"wide-baseline reseed: {used} of {len(keyframes)} keyframes triangulated against a wide-baseline "
-            f"partner, {n_new} Gaussians seeded where the map's depth was off ({timings['reseed']:.1f} s)")
+            f"partner, {n_new} Gaussians seeded where the map's depth was off, {n_carved} in front of the "
+            f"wide-baseline surfaces removed ({timings['reseed']:.1f} s)")
         return pool
 
     rounds = int(cfg["refine"]["remask_rounds"]) if mcfg.enabled and cfg["refine"]["iters"] > 0 else 0

@@ -203,3 +203,34 @@ def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
     np.testing.assert_allclose(np.asarray(gf.features), feats[v, np.rint(u).astype(int)], rtol=1e-6)
     none = seed_where_depth_is_off(rgb, depth, np.full((h, w), 4.4, np.float32), static, c2w, K, 0.3, 2, 3)
     assert none.count == 0
+
+
+def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
+    from rosejax.mapping import in_free_space, in_free_space_reference
+
+    h, w = 24, 32
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    depth = np.full((h, w), 4.0, np.float32)
+    depth[:, :8] = 0.0  # no observed depth on the left: nothing is carved there
+    w2c = np.eye(4)
+    w2c[:3, 3] = [0.0, 0.0, 1.0]  # the camera sits at z = -1 in the world
+    # (pixel u, camera depth) -> expected: in front by > 30 %, just in front, on, behind, off-depth, behind the camera
+    cases = [((20, 12), 2.0, True), ((20, 12), 3.0, False), ((24, 5), 4.0, False), ((16, 18), 6.0, False),
+             ((3, 12), 1.0, False), ((20, 12), -1.0, False)]
+    means = []
+    for (u, v), z, _ in cases:
+        x, y = (u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z
+        means.append([x, y, z - 1.0])
+    means = np.asarray(means, np.float32)
+    got = np.asarray(in_free_space(jnp.asarray(means), jnp.asarray(w2c, jnp.float32), jnp.asarray(K, jnp.float32),
+                                   jnp.asarray(depth), 0.3))
+    np.testing.assert_array_equal(got, [c[2] for c in cases])
+    # the kernel against its slow reference on random points and a random depth map
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-3, -2, -1], [3, 2, 8], size=(3000, 3)).astype(np.float32)
+    d = np.where(rng.random((h, w)) < 0.2, 0.0, rng.uniform(1, 6, (h, w))).astype(np.float32)
+    fast = np.asarray(in_free_space(jnp.asarray(pts), jnp.asarray(w2c, jnp.float32), jnp.asarray(K, jnp.float32),
+                                    jnp.asarray(d), 0.3))
+    slow = in_free_space_reference(pts, w2c, K, d, 0.3)
+    assert fast.sum() > 20
+    np.testing.assert_array_equal(fast, slow)
