@@ -17,7 +17,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float
 
-from rosejax.geometry.warp import backproject
+from rosejax.geometry.warp import backproject, centre_pixels
 from rosejax.losses import weighted_l1
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.types import Camera, Gaussians
@@ -94,14 +94,9 @@ def in_free_space(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float
     """Space carving: Gaussians whose centre projects onto a pixel of the view ``w2c`` with an
     observed depth d > 0 (``depth`` (H, W), 0: none) and lies nearer than (1 - margin) x d, i.e.
     in the free space between the camera and the surface the view saw."""
-    h, w = depth.shape
-    p = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = jnp.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
-    u = jnp.round(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(jnp.int32)
-    v = jnp.round(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(jnp.int32)
-    inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    d = depth[jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)]
-    return inside & (d > 0) & (p[:, 2] < (1.0 - margin) * d)
+    u, v, z, inside = centre_pixels(means, w2c, K, depth.shape)
+    d = depth[v, u]
+    return inside & (d > 0) & (z < (1.0 - margin) * d)
 
 
 def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:

@@ -55,7 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
 from rosejax.geometry import flow as flowmod
-from rosejax.geometry.warp import apply3, overlap_ratio, pixel_grid, transfer_pixels
+from rosejax.geometry.warp import apply3, centre_pixels, overlap_ratio, pixel_grid, transfer_pixels
 
 #: pixel quantities below are for a 320-pixel-wide image and scale with the working width
 REFERENCE_WIDTH: int = 320
@@ -879,10 +879,5 @@ def anchored_in_mask(means: Float[Array, "M 3"], anchor: Int[Array, " M"], frame
                      w2c: Float[Array, "4 4"], K: Float[Array, "3 3"], mask: Bool[Array, "H W"]) -> Bool[Array, " M"]:
     """Gaussians spawned by keyframe ``frame`` whose centre projects into its motion mask: they
     were seeded on a mover (the mask of that keyframe grew after it was mapped)."""
-    h, w = mask.shape
-    p = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = jnp.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
-    u = jnp.round(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(jnp.int32)
-    v = jnp.round(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(jnp.int32)
-    inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    return (anchor == frame) & inside & mask[jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)]
+    u, v, _, inside = centre_pixels(means, w2c, K, mask.shape)
+    return (anchor == frame) & inside & mask[v, u]

@@ -8,8 +8,9 @@ array shapes, i.e. re-compile); writing outputs. Everything that touches the map
 Deterministic: fixed RANSAC seeds, PRNG keys derived from the frame index, a seeded shuffle in
 the refinement, no decision that depends on timing; two back-to-back runs on the synthetic
 walker (BA, a refinement and a mask round included) wrote identical trajectories, maps and
-masks. (Runs on teddy_walker_dev spread by ±0.7 dB / ±0.15 cm ATE, but those compared differed
-in code or ran beside other jobs; the same code under load has not been compared.)
+masks. Not so on teddy_walker_dev: two runs of the same online code, one alone and one beside
+the test suite, diverged after the third backfill event (ATE 1.43 / 1.60 cm, IoU 0.753 / 0.729);
+the source is not found yet (OpenCV or XLA thread scheduling are the suspects).
 """
 
 from __future__ import annotations

@@ -96,6 +96,20 @@ def transfer_pixels(uv_i: Float[Array, "... 2"], depth_i: Float[Array, "..."],
     return jnp.stack([uj, vj], axis=-1), Zj
 
 
+def centre_pixels(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float[Array, "3 3"],
+                  size: tuple[int, int]) -> tuple[Array, Array, Float[Array, " M"], Bool[Array, " M"]]:
+    """Nearest pixel of each point in a view: (u (M,) int32 column, v (M,) int32 row, camera z
+    (M,), inside (M,): in front of the camera and inside the (height, width) ``size``); u, v are
+    clipped into the image, so ``image[v, u]`` is safe (and meaningful where inside)."""
+    h, w = size
+    p = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = jnp.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
+    u = jnp.round(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(jnp.int32)
+    v = jnp.round(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(jnp.int32)
+    inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return jnp.clip(u, 0, w - 1), jnp.clip(v, 0, h - 1), p[:, 2], inside
+
+
 def inside_image(uv: Float[Array, "... 2"], size: tuple[int, int]) -> Bool[Array, "..."]:
     """Whether (u, v) lies in an image of ``size = (width, height)`` (edges included)."""
     w, h = size
