@@ -102,8 +102,9 @@ def in_free_space(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float
 def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:
     """Slow per-Gaussian reference of :func:`in_free_space` (numpy, float64)."""
     out = np.zeros(len(means), bool)
+    T = np.asarray(w2c, np.float64)
     for i, m in enumerate(np.asarray(means, np.float64)):
-        x, y, z = np.asarray(w2c, np.float64)[:3, :3] @ m + np.asarray(w2c, np.float64)[:3, 3]
+        x, y, z = T[:3, :3] @ m + T[:3, 3]
         if z <= 1e-6:
             continue
         u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))

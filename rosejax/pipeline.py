@@ -816,7 +816,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         map with them); the final fit, after its opacity reset, keeps what the views agree with.
         refine.reseed_carve > 0: then the Gaussians in the free space in front of any keyframe's
         wide-baseline depth (nearer than 1 - reseed_carve of it) are removed: the online map's
-        far background sits at 0.2-0.8 x its depth (its seeds need a confident narrow-baseline
+        far background sits at 0.15-0.8 x its depth (its seeds need a confident narrow-baseline
         depth, and a far pixel is confident only when its flow error made it look near)"""
         if mode != "monocular" or not cfg["refine"]["wide_reseed"] or len(keyframes) < 2:
             return pool
