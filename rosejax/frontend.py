@@ -10,11 +10,13 @@ pseudo-depth lifts them to 3D, and PnP with RANSAC gives the frame's pose relati
 keyframe. The photometric tracking of the step then refines it against the map; when PnP fails
 (too few inliers), the constant-velocity guess is used and the log says so.
 
-Keyframe pseudo-depth D~ (a small depth filter): the previous keyframe's depth is carried into
-the new keyframe along the backward flow and transformed by the tracked relative pose, then
-fused, weighted, with the depth triangulated from that flow (confidence W from parallax and the
-forward-backward check); the fused weight is kept per pixel (capped) so that older evidence
-does not freeze the estimate.
+Keyframe pseudo-depth D~ (a small inverse-depth filter, ``fuse_keyframe_depth``): the previous
+keyframe's depth is carried into the new keyframe along the backward flow and transformed by the
+tracked relative pose, then fused in inverse depth with the inverse depth triangulated from that
+flow, each weighted by an information that depends on the baseline across the pixel's ray and
+the forward-backward check, not on the measured depth. The carried weight is capped
+(DEPTH_CARRY_CAP, ~1/10 of one keyframe pair's triangulation on TUM teddy) so that older
+evidence does not freeze the estimate; it mostly fills the pixels the new pair cannot triangulate.
 
 Wide-baseline depth (``wide_baseline_depth``, used before the final refinement at the final
 poses): neighbouring keyframes are a few cm apart, so a far background's parallax between them
@@ -37,9 +39,9 @@ from rosejax.geometry import epipolar
 from rosejax.geometry import flow as flowmod
 from rosejax.geometry.twoview import (
     ANGLE_REF_DEG,
-    depth_confidence,
     fundamental_from_pose,
     triangulate_flow,
+    triangulate_inverse_flow,
 )
 from rosejax.geometry.warp import backproject
 from rosejax.lie import rotation_angle_deg
@@ -53,10 +55,12 @@ PNP_RANSAC_ITERS: int = 100
 PNP_MIN_INLIERS: int = 60
 #: keyframe depth weight at which a pixel is used for PnP / seeding
 DEPTH_MIN_WEIGHT: float = 0.3
-#: cap on the weight carried from the previous keyframe (in units of one good triangulation)
+#: cap on the weight carried from the previous keyframe (in units of one triangulation with
+#: ANGLE_REF parallax at the keyframe's median depth), and the weight of a depth prior
 DEPTH_CARRY_CAP: float = 2.0
-#: triangulated and carried depths further apart than this (relative) are not averaged
-FUSE_MAX_RELATIVE_DIFF: float = 0.2
+#: triangulated and carried inverse depths further apart than this many standard deviations (flow
+#: noise in ANGLE_REF units, ~10 x DIS's ~0.1 deg: 0.3 is ~3 sigma of the real noise) are not averaged
+FUSE_CLASH_SIGMA: float = 0.3
 #: plausible depths as multiples of the keyframe's median depth
 DEPTH_RANGE: tuple[float, float] = (0.2, 8.0)
 #: the wide-baseline partner of a keyframe: the other keyframe with the longest baseline whose
@@ -219,40 +223,73 @@ def wide_baseline_depth(rgb_n: np.ndarray, rgb_x: np.ndarray, T_xn: np.ndarray, 
     return np.where(good, 1.0 / np.where(good, rho, 1.0), 0.0).astype(np.float32), np.where(good, weight, 0.0).astype(np.float32)
 
 
+def reference_inverse_depth(depth: np.ndarray) -> float:
+    """The keyframe's typical inverse depth (median of 1 / depth where depth > 0): the unit that
+    turns the depth filter's inverse-depth information into a dimensionless weight."""
+    good = depth > 0
+    return float(np.median(1.0 / depth[good])) if good.any() else 1.0
+
+
 def fuse_keyframe_depth(prev_depth: np.ndarray, prev_weight: np.ndarray, flow: flowmod.FlowResult,
                         T_pn: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pseudo-depth (H, W) and weight (H, W) of a new keyframe n from the previous keyframe p.
 
     flow: p -> n with its backward flow n -> p; T_pn: camera p -> camera n (tracked).
+
+    An inverse-depth filter: each pixel carries rho = 1 / z and its information I (1 / var(rho),
+    flow noise in ANGLE_REF units). The triangulation of the flow n -> p measures rho with an
+    information from the baseline across the pixel's ray (``triangulate_inverse_flow``) and the
+    forward-backward check, not from the measured depth: a far pixel's measurements are
+    averaged, signed, without favouring the ones that noise made nearer. The weight returned is
+    I x rho_ref^2 (rho_ref: ``reference_inverse_depth``): 1 where rho is known as well as by one
+    triangulation with ANGLE_REF of parallax at the median depth. It does not depend on the
+    pixel's own estimate, so thresholds on it (PnP, seeding) select without bias, and a far
+    pixel gets the weight of its inverse depth's precision (what its reprojection into other
+    views depends on). Measured on a run of TUM teddy + walker (38 keyframes, the run's final
+    poses; median over keyframes, static pixels with confidence >= 0.2 against the sensor depth):
+    pixels beyond 3 m at 0.58 x their depth with the previous filter (weight from the
+    triangulated point's own angle, fused in depth), 0.92 x with this one; coverage 44 -> 66 %;
+    pixels within 2 m unchanged (1.04 x). A texture term (structure tensor along the epipolar
+    line) was tried and dropped: DIS's fb-consistent fill-in on the white walls survives it and
+    the noisy but unbiased far pixels do not (far 0.53 x, coverage 17 %).
     """
     h, w = prev_depth.shape
     grid = flowmod.pixel_grid(h, w)
     Kj = jnp.asarray(K, jnp.float32)
     T_np = np.linalg.inv(T_pn)
-    d_tri, angle, front = triangulate_flow(jnp.asarray(flow.flow_bw), Kj, Kj, jnp.asarray(T_np, jnp.float32))
+    rho_t, par, ray_ok = (np.asarray(x) for x in
+                          triangulate_inverse_flow(jnp.asarray(flow.flow_bw), Kj, Kj, jnp.asarray(T_np, jnp.float32)))
     _, bconf = flowmod.fb_confidence(flowmod.fb_error(flow.flow_bw, flow.flow), TRI_FB_THRESHOLD_PX)
-    w_tri = np.asarray(depth_confidence(angle, front, jnp.asarray(bconf), jnp.zeros((h, w))))
-    d_tri = np.asarray(d_tri)
-    w_tri = np.where(np.isfinite(d_tri) & (d_tri > 0), w_tri, 0.0)
-    # carry the previous estimate: sample it where the new pixel came from, move it into n
+    info_t = bconf * np.square(np.linalg.norm(par, axis=-1) / np.deg2rad(ANGLE_REF_DEG))
+    # beyond infinity by more than the clash margin: a flow blunder, not noise about a far point
+    sigma_t = 1.0 / np.sqrt(np.maximum(info_t, 1e-30))
+    info_t = np.where(ray_ok & np.isfinite(rho_t) & (rho_t > -FUSE_CLASH_SIGMA * sigma_t), info_t, 0.0)
+    # carry the previous estimate: sample it where the new pixel came from, move it into n;
+    # var(rho) scales with (z_p / z_n)^4 under the move (d rho_n / d rho_p = z_p^2 / z_n^2)
+    rho_ref_p = reference_inverse_depth(prev_depth)
     coords = grid + flow.flow_bw
     d_prev = flowmod.sample_bilinear(prev_depth.astype(np.float32), coords)
-    w_prev = flowmod.sample_bilinear(prev_weight.astype(np.float32), coords)
+    w_prev = np.minimum(flowmod.sample_bilinear(prev_weight.astype(np.float32), coords), DEPTH_CARRY_CAP)
     X = _lift_dense(d_prev, coords, K)
     z_carry = X @ T_pn[2, :3] + T_pn[2, 3]
     carried = (d_prev > 0) & (z_carry > 0) & (bconf > 0)
-    w_carry = np.where(carried, np.minimum(w_prev, DEPTH_CARRY_CAP), 0.0)
-    # where both exist and disagree, the better-supported one wins (a flow outlier must not be
-    # averaged into a good estimate) and its weight is reduced by the other's
-    both = (w_carry > 0) & (w_tri > 0)
-    clash = both & (np.abs(d_tri - z_carry) > FUSE_MAX_RELATIVE_DIFF * np.maximum(z_carry, 1e-9))
-    keep_tri = clash & (w_tri > w_carry)
-    w_tri, w_carry = (np.where(clash, np.where(keep_tri, w_tri - w_carry, 0.0), w_tri),
-                      np.where(clash, np.where(keep_tri, 0.0, w_carry - w_tri), w_carry))
-    total = w_carry + w_tri
-    fused = (w_carry * np.where(carried, z_carry, 0.0) + w_tri * np.where(w_tri > 0, d_tri, 0.0))
-    depth = np.where(total > 0, fused / np.maximum(total, 1e-12), 0.0)
-    return plausible_depth(depth, total)
+    zc = np.where(carried, z_carry, 1.0)
+    rho_c = 1.0 / zc
+    info_c = np.where(carried, w_prev / rho_ref_p ** 2 * np.square(np.square(zc / np.where(carried, d_prev, 1.0))), 0.0)
+    # where both exist and disagree beyond their noise, the better-supported one wins (a flow
+    # outlier must not be averaged into a good estimate) and its information is reduced by the other's
+    both = (info_c > 0) & (info_t > 0)
+    gap = np.abs(rho_t - rho_c)
+    clash = both & (gap > FUSE_CLASH_SIGMA * np.sqrt(1.0 / np.maximum(info_t, 1e-30) + 1.0 / np.maximum(info_c, 1e-30)))
+    keep_t = clash & (info_t > info_c)
+    info_t, info_c = (np.where(clash, np.where(keep_t, info_t - info_c, 0.0), info_t),
+                      np.where(clash, np.where(keep_t, 0.0, info_c - info_t), info_c))
+    info = info_c + info_t
+    rho = np.where(info > 0, (info_c * rho_c + info_t * np.where(info_t > 0, rho_t, 0.0)) / np.maximum(info, 1e-30), 0.0)
+    good = (info > 0) & (rho > 0)
+    depth = np.where(good, 1.0 / np.where(good, rho, 1.0), 0.0)
+    weight = np.where(good, info, 0.0) * reference_inverse_depth(depth) ** 2
+    return plausible_depth(depth, weight)
 
 
 def plausible_depth(depth: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

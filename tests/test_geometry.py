@@ -308,6 +308,36 @@ def test_dense_triangulation_recovers_depth_and_confidence():
     assert conf[near].mean() > conf[far].mean()
 
 
+def test_inverse_depth_triangulation_matches_its_reference():
+    # exact flow: rho = 1 / depth; noisy flow (0.3 px): the kernel's linear solution against the
+    # reference's 1D minimisation of the reprojection error; parallax (d x1 / d rho at rho = 0)
+    # against finite differences; a far point's noise may give rho < 0, it is returned signed
+    h, w = 12, 16
+    K = twoview.intrinsics(20.0, w, h)
+    T = rigid(rot([0, 1, 0], 3.0), [0.3, 0.02, 0.05])
+    depth = np.random.default_rng(0).uniform(1.0, 5.0, (h, w))
+    Kj, Tj = jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32)
+    uv = warp.warp_depth(f32(depth), Kj, Kj, Tj, (w, h)).coords
+    fl = np.asarray(uv) - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1)
+    rho, par, ok = jax.jit(twoview.triangulate_inverse_flow)(f32(fl), Kj, Kj, Tj)
+    assert bool(jnp.all(ok))
+    np.testing.assert_allclose(np.asarray(rho), 1.0 / depth, atol=2e-6)
+    noisy = fl + np.random.default_rng(1).normal(0.0, 0.3, fl.shape)
+    rho_n, par_n, _ = twoview.triangulate_inverse_flow(f32(noisy), Kj, Kj, Tj)
+    rho_r, par_r = twoview.triangulate_inverse_flow_reference(noisy, K, K, T)
+    np.testing.assert_allclose(np.asarray(rho_n), rho_r, atol=3e-3)
+    np.testing.assert_allclose(np.asarray(par_n), par_r, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(par), par_r, atol=1e-5)  # does not depend on the flow
+    # points at infinity (rotation-only flow) moved 0.5 px against their parallax: rho < 0, of the
+    # size the gain predicts
+    flow_inf = np.asarray(warp.warp_depth(f32(np.full((h, w), 1e7)), Kj, Kj, Tj, (w, h)).coords) \
+        - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1)
+    p = np.asarray(par)
+    gain = np.linalg.norm(p, axis=-1)
+    rho_neg = np.asarray(twoview.triangulate_inverse_flow(f32(flow_inf - 0.5 * p / gain[..., None]), Kj, Kj, Tj)[0])
+    np.testing.assert_allclose(rho_neg, -0.5 / (K[0, 0] * gain), rtol=0.05)
+
+
 def test_no_parallax_is_an_input_error():
     r = np.random.default_rng(0)
     img = cv2.GaussianBlur(r.uniform(0, 255, (96, 128, 3)).astype(np.uint8), (0, 0), 2.0)

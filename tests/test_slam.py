@@ -78,6 +78,48 @@ def test_keyframe_depth_fusion_recovers_the_true_depth(room):
     assert region.mean() > 0.5 * good.mean()
 
 
+def _flows(room, a, b, depth_of=lambda d: d, bw_noise_px=0.0, seed=0):
+    """FlowResult a -> b of the room's depth (or of depth_of(depth)), optional noise on the backward flow."""
+    T = room.w2c[b] @ room.c2w[a]
+    fw = _exact_flow(depth_of(room.depth[a]).astype(np.float32), room.K, T, None)
+    bw = _exact_flow(depth_of(room.depth[b]).astype(np.float32), room.K, np.linalg.inv(T), None)
+    bw = bw + np.random.default_rng(seed).normal(0.0, bw_noise_px, bw.shape).astype(np.float32)
+    err = flowmod.fb_error(fw, bw)
+    valid, conf = flowmod.fb_confidence(err, 1.0)
+    return flowmod.FlowResult(fw, bw, err, valid, conf), T
+
+
+def test_keyframe_depth_fusion_is_unbiased_on_far_pixels_under_flow_noise(room_fine):
+    # 0.6 px of noise on a ~4 px parallax: the far quarter's confident depths must stay centred on
+    # the truth. A weight from the triangulated point's own angle (the filter before) kept the
+    # far pixels that noise made nearer: median 0.83 x their depth here
+    fl, T = _flows(room_fine, 0, 3, bw_noise_px=0.6)
+    truth = room_fine.depth[3]
+    far = truth > np.percentile(truth, 75)
+    z = np.zeros(truth.shape, np.float32)
+    depth, weight = frontend.fuse_keyframe_depth(z, z, fl, T, room_fine.K)
+    sel = far & (frontend.confidence_from_weight(weight) >= 0.2) & (depth > 0)
+    assert sel.sum() > 0.8 * far.sum()
+    assert abs(np.median(depth[sel] / truth[sel]) - 1.0) < 0.03
+
+
+def test_keyframe_depth_weight_does_not_depend_on_the_measured_depth(room_fine):
+    # the far tenth of the scene seen at half its depth (a flow error that looks like parallax):
+    # its depths halve, its weights move with the near pixels' (only the keyframe's reference
+    # inverse depth changes), so a weight threshold does not prefer the nearer, wrong depths
+    thr = np.percentile(room_fine.depth[3], 90)
+    z = np.zeros(room_fine.depth[3].shape, np.float32)
+    d1, w1 = frontend.fuse_keyframe_depth(z, z, *_flows(room_fine, 0, 3), room_fine.K)
+    d2, w2 = frontend.fuse_keyframe_depth(z, z, *_flows(room_fine, 0, 3, lambda d: np.where(d > thr, d / 2, d)),
+                                          room_fine.K)
+    far = room_fine.depth[3] > thr
+    ok = (w1 > 0) & (w2 > 0)
+    assert (ok & far).sum() > 0.7 * far.sum()
+    np.testing.assert_allclose(np.median(d2[ok & far] / d1[ok & far]), 0.5, rtol=1e-3)
+    np.testing.assert_allclose(np.median(w2[ok & far] / w1[ok & far]), np.median(w2[ok & ~far] / w1[ok & ~far]),
+                               rtol=1e-3)
+
+
 def test_triangulation_information_does_not_depend_on_the_measured_depth(room_fine):
     # the same pixels and baseline, flows of the true scene and of one at a third of its depth:
     # the inverse depths differ 3x, their information does not (a weight from the triangulated

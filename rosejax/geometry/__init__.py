@@ -21,7 +21,8 @@ from rosejax.geometry.twoview import (BundleResult, FocalEstimate, PairGeometry,
                                       fundamental_from_pose, initialize_from_video,
                                       initialize_two_view, intrinsics, pair_geometry,
                                       pair_observations, principal_point, refine_pose,
-                                      relative_pose, select_second_frame, triangulate_flow)
+                                      relative_pose, select_second_frame, triangulate_flow,
+                                      triangulate_inverse_flow, triangulate_inverse_flow_reference)
 from rosejax.geometry.warp import (WarpResult, backproject, overlap_ratio, project,
                                    sample_bilinear, sample_bilinear_reference, transfer_pixels,
                                    warp_depth, warp_depth_reference)
@@ -36,6 +37,7 @@ __all__ = [
     "pair_geometry", "pair_observations", "principal_point", "project", "refine_pose",
     "relative_pose", "sample_bilinear", "sample_bilinear_reference", "sample_correspondences",
     "sampson_distance", "sampson_distance_reference",
-    "sampson_map", "select_second_frame", "transfer_pixels", "triangulate_flow", "warp_depth",
+    "sampson_map", "select_second_frame", "transfer_pixels", "triangulate_flow",
+    "triangulate_inverse_flow", "triangulate_inverse_flow_reference", "warp_depth",
     "warp_depth_reference",
 ]

@@ -1021,6 +1021,64 @@ def triangulate_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: F
     return depth, angle, in_front
 
 
+def triangulate_inverse_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: Float[Array, "3 3"],
+                             T_10: Float[Array, "4 4"]) -> tuple[Float[Array, "H W"], Float[Array, "H W 2"], Bool[Array, "H W"]]:
+    """Signed inverse depth of every flow correspondence along the ray of view 0, and its parallax.
+
+    Returns (rho (H, W): 1 / camera-0 z, may be <= 0 where noise puts a far point beyond
+    infinity; parallax (H, W, 2): d x1 / d rho at rho = 0, the displacement in view 1's
+    normalised coordinates per unit inverse depth (its norm is the gain, its direction the
+    epipolar line's); ray_ok (H, W): the ray's point at infinity is in front of view 1). With X1 ~ a + rho t (a = R K0^-1 p0), x1 (a_z + rho t_z) = a_x + rho t_x is
+    linear in rho: rho = A.B / B.B with A = a_xy - x1 a_z, B = x1 t_z - t_xy (least squares over
+    both image axes). Flow noise s (normalised units) gives rho the standard deviation s / gain:
+    a precision that depends on the ray and the baseline, not on the measured depth, so weighing
+    or selecting by it does not favour the measurements that noise made nearer (unlike a weight
+    from the triangulated point's own angle).
+    """
+    h, w = flow.shape[:2]
+    uv0 = pixel_grid(h, w, flow.dtype)
+    ray0 = backproject(uv0, jnp.ones((h, w), flow.dtype), K0)  # (H, W, 3), z = 1
+    n1 = backproject(uv0 + flow, jnp.ones((h, w), flow.dtype), K1)  # (H, W, 3) (x1, y1, 1)
+    R, t = T_10[:3, :3], T_10[:3, 3]
+    a = apply3(R, ray0)  # (H, W, 3)
+    A = a[..., :2] - n1[..., :2] * a[..., 2:3]
+    B = n1[..., :2] * t[2] - t[:2]
+    rho = jnp.sum(A * B, -1) / jnp.maximum(jnp.sum(B * B, -1), 1e-20)
+    az = a[..., 2]
+    ray_ok = az > 1e-6
+    G = (t[:2] - a[..., :2] / jnp.where(ray_ok, az, 1.0)[..., None] * t[2]) / jnp.where(ray_ok, az, 1.0)[..., None]
+    return rho, jnp.where(ray_ok[..., None], G, 0.0), ray_ok
+
+
+def triangulate_inverse_flow_reference(flow: np.ndarray, K0: np.ndarray, K1: np.ndarray, T_10: np.ndarray
+                                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Slow per-pixel reference of :func:`triangulate_inverse_flow` (rho, parallax): rho minimises
+    the squared reprojection error in view 1's normalised coordinates (a bounded 1D search per
+    pixel; equal to the kernel's linear solution where the flow is exact); the parallax is a
+    central finite difference of the projection of the ray's point at inverse depth 0."""
+    flow, K0, K1, T_10 = (np.asarray(x, np.float64) for x in (flow, K0, K1, T_10))
+    h, w = flow.shape[:2]
+    R, t = T_10[:3, :3], T_10[:3, 3]
+    K0i, K1i = np.linalg.inv(K0), np.linalg.inv(K1)
+    rho, parallax = np.zeros((h, w)), np.zeros((h, w, 2))
+
+    def proj(a, r):  # normalised view-1 coordinates of the ray's point at inverse depth r
+        X = a + r * t
+        return X[:2] / X[2]
+
+    for v in range(h):
+        for u in range(w):
+            a = R @ (K0i @ np.array([u, v, 1.0]))
+            x1 = (K1i @ np.array([u + flow[v, u, 0], v + flow[v, u, 1], 1.0]))[:2]
+            res = scipy.optimize.minimize_scalar(lambda r: float(np.sum(np.square(proj(a, r) - x1))),
+                                                 bounds=(-10.0, 100.0), method="bounded",
+                                                 options=dict(xatol=1e-10))
+            rho[v, u] = res.x
+            e = 1e-6
+            parallax[v, u] = (proj(a, e) - proj(a, -e)) / (2 * e)
+    return rho, parallax
+
+
 def depth_confidence(angle: Float[Array, "H W"], in_front: Bool[Array, "H W"],
                      flow_confidence: Float[Array, "H W"], sampson: Float[Array, "H W"],
                      angle_ref_deg: float = ANGLE_REF_DEG,
