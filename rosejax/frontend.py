@@ -146,10 +146,12 @@ def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.nd
     The information is conf x (b_perp / ANGLE_REF)^2, b_perp the baseline across the pixel's ray:
     a point at inverse depth rho shows the parallax rho b_perp, so rho^2 x information =
     (parallax / ANGLE_REF)^2 is the usual angle weight. Unlike a weight computed from the
-    triangulated point's own angle, it does not depend on the measured depth, so a threshold on it
-    does not prefer the measurements that a flow error made nearer (as the keyframe fusion's angle
-    weight does: on TUM teddy its confident 3-5 cm-baseline triangulations of the 5 m walls came
-    out at 0.2-0.3 x their depth).
+    triangulated point's own angle, it does not depend on the measured depth (the keyframe filter,
+    ``fuse_keyframe_depth``, uses the same information through ``triangulate_inverse_flow``). The
+    wide-baseline threshold below is on rho^2 x information, the relative precision, which does
+    depend on the estimate; replayed on one teddy_walker_dev run's 37 wide pairs, a threshold on
+    the information alone gave the same far-background depth (1.21 x against 1.18 x the sensor's,
+    coverage 11 % against 9 %): over a wide baseline the coverage is set by the flow checks.
     """
     h, w = flow_nx.shape[:2]
     T_nx = np.linalg.inv(T_xn)  # camera n -> camera x

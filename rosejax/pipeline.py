@@ -812,12 +812,11 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         final poses (``frontend.wide_baseline_depth``); where the map's surface is further than
         refine.reseed_depth_diff (relative) from that depth, Gaussians are seeded on it. The online
         keyframe depth comes from neighbours a few cm apart, whose parallax of a far background is
-        below the flow noise (TUM teddy: its 5 m walls came out at 0.2-0.3 x their depth, and the
-        map with them); the final fit, after its opacity reset, keeps what the views agree with.
-        refine.reseed_carve > 0: then the Gaussians in the free space in front of any keyframe's
-        wide-baseline depth (nearer than 1 - reseed_carve of it) are removed: the online map's
-        far background sits at 0.15-0.8 x its depth (its seeds need a confident narrow-baseline
-        depth, and a far pixel is confident only when its flow error made it look near)"""
+        a few px, near the flow noise; the final fit, after its opacity reset, keeps what the views
+        agree with. refine.reseed_carve > 0: then the Gaussians in the free space in front of any
+        keyframe's wide-baseline depth (nearer than 1 - reseed_carve of it) are removed. Both were
+        added when the keyframe filter weighted by the triangulated point's own angle and the
+        online far background sat at 0.15-0.8 x its depth (``frontend.fuse_keyframe_depth``)."""
         if mode != "monocular" or not cfg["refine"]["wide_reseed"] or len(keyframes) < 2:
             return pool
         t0 = time.perf_counter()

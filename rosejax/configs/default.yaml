@@ -122,7 +122,7 @@ refine:
                           # keyframe at the final poses and seeded where the map's depth is off (far background)
   reseed_depth_diff: 0.3  # ... by more than this, relative
   reseed_carve: 0.3       # ... then the Gaussians nearer than (1 - this) x any keyframe's wide-baseline depth are removed
-                          # (free space: the online far background sits at 0.15-0.8 x its depth; 0: off)
+                          # (free space seen through by a wide-baseline pair; 0: off)
   final_w_depth: 0.1      # monocular: the flow pseudo-depth's weight in the final fit (else mapping.w_depth, 0.2);
                           # one teddy_walker_dev map: 20.29 / 20.48 / 20.71 / 20.90 dB behind the walker at 0.2 / 0.1 / 0.05 / 0,
                           # depth error 0.395 / 0.397 / 0.410 / 0.474; synthetic walker depth error 0.016 at 0.2, 0.021 at 0.1, 0.028 at 0.05
