@@ -15,7 +15,7 @@ keyframe's depth is carried into the new keyframe along the backward flow and tr
 tracked relative pose, then fused in inverse depth with the inverse depth triangulated from that
 flow, each weighted by an information that depends on the baseline across the pixel's ray and
 the forward-backward check, not on the measured depth. The carried weight is capped
-(DEPTH_CARRY_CAP, ~1/10 of one keyframe pair's triangulation on TUM teddy) so that older
+(DEPTH_CARRY_CAP: on TUM teddy one keyframe pair's triangulation weighs 25-140, median) so that older
 evidence does not freeze the estimate; it mostly fills the pixels the new pair cannot triangulate.
 
 Wide-baseline depth (``wide_baseline_depth``, used before the final refinement at the final
