@@ -8,9 +8,10 @@ array shapes, i.e. re-compile); writing outputs. Everything that touches the map
 Deterministic: fixed RANSAC seeds, PRNG keys derived from the frame index, a seeded shuffle in
 the refinement, no decision that depends on timing; two back-to-back runs on the synthetic
 walker (BA, a refinement and a mask round included) wrote identical trajectories, maps and
-masks. Not so on teddy_walker_dev: two runs of the same online code, one alone and one beside
-the test suite, diverged after the third backfill event (ATE 1.43 / 1.60 cm, IoU 0.753 / 0.729);
-the source is not found yet (OpenCV or XLA thread scheduling are the suspects).
+masks. Not always so on teddy_walker_dev: of three runs of one version, two (each beside another
+run) wrote identical outputs and one (beside pytest) diverged after the sixth backfill event
+(ATE 1.21 / 1.40 cm); the source is not found (the native kernels, seeds and iteration orders
+were checked).
 """
 
 from __future__ import annotations

@@ -993,6 +993,21 @@ def relative_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, *,
 # --- dense triangulation (pure JAX) ----------------------------------------------------------
 
 
+def _ray_equations(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: Float[Array, "3 3"],
+                   T_10: Float[Array, "4 4"]) -> tuple[Float[Array, "H W 3"], Float[Array, "H W 2"], Float[Array, "H W 2"]]:
+    """The two projection equations of view 1 for a point on each view-0 ray: (a (H, W, 3) the
+    ray direction R K0^-1 p0 in view 1, A, B (H, W, 2)) with d A = B for the depth d of
+    X0 = d K0^-1 p0 and A = rho B for its inverse depth rho; A = a_xy - x1 a_z,
+    B = x1 t_z - t_xy, x1 the normalised view-1 coordinates of p0 + flow."""
+    h, w = flow.shape[:2]
+    uv0 = pixel_grid(h, w, flow.dtype)
+    ray0 = backproject(uv0, jnp.ones((h, w), flow.dtype), K0)  # (H, W, 3), z = 1
+    n1 = backproject(uv0 + flow, jnp.ones((h, w), flow.dtype), K1)  # (H, W, 3) (x1, y1, 1)
+    R, t = T_10[:3, :3], T_10[:3, 3]
+    a = apply3(R, ray0)
+    return a, a[..., :2] - n1[..., :2] * a[..., 2:3], n1[..., :2] * t[2] - t[:2]
+
+
 def triangulate_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: Float[Array, "3 3"],
                      T_10: Float[Array, "4 4"]
                      ) -> tuple[Float[Array, "H W"], Float[Array, "H W"], Bool[Array, "H W"]]:
@@ -1003,14 +1018,8 @@ def triangulate_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"], K1: F
     of X = d K0^-1 p0 in linear least squares: d (a_x - x1 a_z) = x1 t_z - t_x (and y), with
     a = R K0^-1 p0 and (x1, y1) the normalised coordinates of p0 + flow in view 1.
     """
-    h, w = flow.shape[:2]
-    uv0 = pixel_grid(h, w, flow.dtype)
-    ray0 = backproject(uv0, jnp.ones((h, w), flow.dtype), K0)  # (H, W, 3), z = 1
-    n1 = backproject(uv0 + flow, jnp.ones((h, w), flow.dtype), K1)  # (H, W, 3) (x1, y1, 1)
-    R, t = T_10[:3, :3], T_10[:3, 3]
-    a = apply3(R, ray0)  # (H, W, 3) ray direction in view 1
-    A = jnp.stack([a[..., 0] - n1[..., 0] * a[..., 2], a[..., 1] - n1[..., 1] * a[..., 2]], -1)
-    B = jnp.stack([n1[..., 0] * t[2] - t[0], n1[..., 1] * t[2] - t[1]], -1)
+    a, A, B = _ray_equations(flow, K0, K1, T_10)
+    t = T_10[:3, 3]
     den = jnp.sum(A * A, axis=-1)
     depth = jnp.sum(A * B, axis=-1) / jnp.maximum(den, 1e-20)  # (H, W)
     X1 = depth[..., None] * a + t  # (H, W, 3) point in view 1
@@ -1028,21 +1037,15 @@ def triangulate_inverse_flow(flow: Float[Array, "H W 2"], K0: Float[Array, "3 3"
     Returns (rho (H, W): 1 / camera-0 z, may be <= 0 where noise puts a far point beyond
     infinity; parallax (H, W, 2): d x1 / d rho at rho = 0, the displacement in view 1's
     normalised coordinates per unit inverse depth (its norm is the gain, its direction the
-    epipolar line's); ray_ok (H, W): the ray's point at infinity is in front of view 1). With X1 ~ a + rho t (a = R K0^-1 p0), x1 (a_z + rho t_z) = a_x + rho t_x is
-    linear in rho: rho = A.B / B.B with A = a_xy - x1 a_z, B = x1 t_z - t_xy (least squares over
-    both image axes). Flow noise s (normalised units) gives rho the standard deviation s / gain:
+    epipolar line's); ray_ok (H, W): the ray's point at infinity is in front of view 1). With
+    X1 ~ a + rho t (a = R K0^-1 p0), x1 (a_z + rho t_z) = a_x + rho t_x is linear in rho:
+    rho = A.B / B.B (``_ray_equations``; least squares over both image axes). Flow noise s (normalised units) gives rho the standard deviation s / gain:
     a precision that depends on the ray and the baseline, not on the measured depth, so weighing
     or selecting by it does not favour the measurements that noise made nearer (unlike a weight
     from the triangulated point's own angle).
     """
-    h, w = flow.shape[:2]
-    uv0 = pixel_grid(h, w, flow.dtype)
-    ray0 = backproject(uv0, jnp.ones((h, w), flow.dtype), K0)  # (H, W, 3), z = 1
-    n1 = backproject(uv0 + flow, jnp.ones((h, w), flow.dtype), K1)  # (H, W, 3) (x1, y1, 1)
-    R, t = T_10[:3, :3], T_10[:3, 3]
-    a = apply3(R, ray0)  # (H, W, 3)
-    A = a[..., :2] - n1[..., :2] * a[..., 2:3]
-    B = n1[..., :2] * t[2] - t[:2]
+    a, A, B = _ray_equations(flow, K0, K1, T_10)
+    t = T_10[:3, 3]
     rho = jnp.sum(A * B, -1) / jnp.maximum(jnp.sum(B * B, -1), 1e-20)
     az = a[..., 2]
     ray_ok = az > 1e-6
