@@ -37,7 +37,7 @@ from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
 from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
-from rosejax.mapping import depth_is_off, in_free_space, seed_from_depth
+from rosejax.mapping import carving_depth, depth_is_off, in_free_space, seed_from_depth, seen_through
 from rosejax.refine import RefineParams, Views, refine_global
 from rosejax.render import capacity_for, render_with_capacity, required_capacity
 from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
@@ -56,6 +56,13 @@ RANSAC_SEED: int = 0
 MAX_CAPACITY: int = 1 << 28
 #: a tracking step whose loss exceeds this multiple of the running median is reported
 LOSS_ALARM_FACTOR: float = 3.0
+#: online free-space carving (mapping.carve): a keyframe carves with its pixels of at least this
+#: pseudo-depth confidence (static ones only) ...
+CARVE_MIN_CONFIDENCE: float = 0.5
+#: ... each taking the least depth within this many pixels (at 320 wide; mapping.carving_depth) ...
+CARVE_EDGE_PX: float = 2.0
+#: ... and a new keyframe's Gaussians are tested against this many earlier keyframes
+CARVE_KEYFRAMES: int = 8
 
 
 @dataclass
@@ -133,9 +140,14 @@ def validate_config(cfg: dict) -> None:
     need(2 <= cfg["keyframes"]["ring_size"] <= 64, "keyframes.ring_size", "an integer in 2..64")
     need(cfg["mapping"]["iters"] >= 0 and cfg["mapping"]["init_iters"] >= 0, "mapping.iters", "iterations >= 0")
     need(1 <= cfg["mapping"]["seed_stride"] <= 64, "mapping.seed_stride", "an integer in 1..64")
+    need(isinstance(cfg["mapping"]["carve"], (int, float)) and math.isfinite(cfg["mapping"]["carve"])
+         and 0.0 <= cfg["mapping"]["carve"] < 1.0, "mapping.carve", "a fraction in [0, 1) (0: off)")
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
+    need(isinstance(cfg["refine"]["remask_rigid_factor"], (int, float))
+         and math.isfinite(cfg["refine"]["remask_rigid_factor"]) and 0.0 < cfg["refine"]["remask_rigid_factor"] <= 100.0,
+         "refine.remask_rigid_factor", "a factor in (0, 100]")
     need(0.0 < cfg["refine"]["reseed_depth_diff"] <= 10.0, "refine.reseed_depth_diff", "a number in (0, 10]")
     need(isinstance(cfg["refine"]["reseed_carve"], (int, float)) and math.isfinite(cfg["refine"]["reseed_carve"])
          and 0.0 <= cfg["refine"]["reseed_carve"] < 1.0, "refine.reseed_carve", "a fraction in [0, 1)")
@@ -544,6 +556,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         frame_ms["keyframe"].append(1000 * (time.perf_counter() - t0))
         keyframes.append(i)
         kf_store.append([np.asarray(inp.rgb), depth, conf, static])
+        if carve > 0:
+            carve_seen_through(i, np.asarray(out.w2c, np.float64))
         masker.add_keyframe(i, rgb, depth * static, np.asarray(out.w2c, np.float64))
         affine = np.asarray(out.affine, np.float64)
         return out
@@ -591,6 +605,29 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         state = eqx.tree_at(lambda s: (s.pool, s.keyframes), state, (pool, ring))
         if removed:
             log(f"backfill: masks of {len(changed)} earlier frames grew; {removed} Gaussians seeded on the mover removed")
+
+    carve = float(cfg["mapping"]["carve"])
+    carve_views: list[tuple[np.ndarray, np.ndarray]] = []  # (w2c, carving depth) of the recent keyframes
+    carved = [0]
+
+    def carve_seen_through(i, w2c_k):
+        """Online free-space carving (mapping.seen_through) after keyframe i was mapped: its
+        confident static pseudo-depth against the Gaussians of the others, the last
+        CARVE_KEYFRAMES keyframes' against those it spawned."""
+        nonlocal state
+        k = kf_store[-1]
+        d_k = carving_depth(k[1], k[2], CARVE_MIN_CONFIDENCE, max(0, int(round(CARVE_EDGE_PX * px))))
+        old = carve_views[-CARVE_KEYFRAMES:]
+        Ts = np.stack([T for T, _ in old]) if old else np.zeros((0, 4, 4))
+        ds = np.stack([d for _, d in old]) if old else np.zeros((0, h, w), np.float32)
+        pool = state.pool
+        hit = seen_through(pool.gaussians.means, pool.anchor, jnp.int32(i), jnp.asarray(w2c_k, jnp.float32),
+                           jnp.asarray(d_k), jnp.asarray(Ts, jnp.float32), jnp.asarray(ds), jnp.asarray(K, jnp.float32),
+                           jnp.float32(carve))
+        hit = hit & pool.active
+        carved[0] += int(jnp.sum(hit))
+        state = eqx.tree_at(lambda s_: s_.pool, state, pool.with_active(pool.active & ~hit))
+        carve_views.append((w2c_k, d_k))
 
     kf_slot: dict[int, int] = {}
     static0 = (~motion_mask(first, cache.rgb(first), np.eye(4))).astype(np.float32)
@@ -688,6 +725,9 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             progress(t, n, dict(loss=loss, keyframes=len(keyframes), gaussians=int(out.n_active)))
     if ok.sum() < 2:
         raise InputError(f"{seq.path}: fewer than 2 usable frames")
+
+    if carve > 0:
+        log(f"online free-space carving: {carved[0]} Gaussians that a keyframe saw through removed")
 
     # --- global bundle adjustment of the keyframes (flow tracks), then the photometric refinement;
     # the other frames keep their pose relative to their reference keyframe, Gaussians move with
@@ -887,7 +927,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     for r in range(rounds):
         t0 = time.perf_counter()
         tracked = [int(t) for t in np.flatnonzero(ok)]
-        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final, mcfg)
+        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final,
+                              dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"])))
         K_f = jnp.asarray(np.asarray(cam_final.K), jnp.float32)
         active = pool.active
         for s_, (k, c) in enumerate(zip(keyframes, kf_c2w)):

@@ -234,3 +234,55 @@ def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
     slow = in_free_space_reference(pts, w2c, K, d, 0.3)
     assert fast.sum() > 20
     np.testing.assert_array_equal(fast, slow)
+
+
+def test_seen_through_carves_both_ways_and_matches_its_reference():
+    """Online carving: the new keyframe removes the other keyframes' Gaussians it sees through, the
+    earlier keyframes remove the new keyframe's; nothing of the new keyframe's own surface goes."""
+    from rosejax.mapping import seen_through, seen_through_reference
+
+    h, w = 24, 32
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    wall = np.full((h, w), 4.0, np.float32)
+    near_new = np.array([0.0, 0.0, 1.5], np.float32)  # a mover the new keyframe 9 spawned, in front of the wall
+    near_old = np.array([0.6, 0.0, 2.0], np.float32)  # one that keyframe 3 spawned
+    on_wall = np.array([0.1, 0.1, 4.0], np.float32)  # static, spawned by 9
+    means = np.stack([near_new, near_old, on_wall])
+    anchor = np.array([9, 3, 9])
+    eye = np.eye(4, dtype=np.float32)
+    # the new keyframe saw the mover it spawned (its depth there is 1.5): only the earlier view carves it
+    d_new = wall.copy()
+    d_new[h // 2 - 2:h // 2 + 3, w // 2 - 2:w // 2 + 3] = 1.5
+    got = np.asarray(seen_through(jnp.asarray(means), jnp.asarray(anchor), 9, jnp.asarray(eye), jnp.asarray(d_new),
+                                  jnp.asarray(eye[None]), jnp.asarray(wall[None]), jnp.asarray(K, jnp.float32), 0.3))
+    np.testing.assert_array_equal(got, [True, True, False])
+    alone = np.asarray(seen_through(jnp.asarray(means), jnp.asarray(anchor), 9, jnp.asarray(eye), jnp.asarray(d_new),
+                                    jnp.zeros((0, 4, 4)), jnp.zeros((0, h, w)), jnp.asarray(K, jnp.float32), 0.3))
+    np.testing.assert_array_equal(alone, [False, True, False])
+    # random scenes against the slow reference
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-3, -2, 0.5], [3, 2, 8], size=(2000, 3)).astype(np.float32)
+    anc = rng.integers(0, 4, 2000)
+    Ts = np.stack([np.eye(4)] * 3).astype(np.float32)
+    Ts[:, :3, 3] = rng.normal(0, 0.3, (3, 3))
+    ds = np.where(rng.random((3, h, w)) < 0.2, 0.0, rng.uniform(1, 6, (3, h, w))).astype(np.float32)
+    fast = np.asarray(seen_through(jnp.asarray(pts), jnp.asarray(anc), 2, jnp.asarray(Ts[0]), jnp.asarray(ds[0]),
+                                   jnp.asarray(Ts[1:]), jnp.asarray(ds[1:]), jnp.asarray(K, jnp.float32), 0.3))
+    slow = seen_through_reference(pts, anc, 2, Ts[0], ds[0], Ts[1:], ds[1:], K, 0.3)
+    assert fast[anc == 2].sum() > 10 and fast[anc != 2].sum() > 10
+    np.testing.assert_array_equal(fast, slow)
+
+
+def test_carving_depth_keeps_confident_pixels_and_backs_off_at_depth_edges():
+    from rosejax.mapping import carving_depth
+
+    d = np.full((20, 20), 4.0, np.float32)
+    d[:, :10] = 1.0  # a near object on the left
+    conf = np.ones_like(d)
+    conf[15:, :] = 0.1
+    out = carving_depth(d, conf, 0.5, 2)
+    assert np.all(out[15:] == 0) and np.all(out[13:15] == 0)  # unconfident rows, and 2 px next to them
+    assert np.all(out[:2] == 0)  # nor at the image border (nothing is known beyond it)
+    assert np.all(out[2:13, 10:12] == 1.0)  # next to the edge the far side carves no deeper than the near side
+    np.testing.assert_array_equal(out[2:13, 12:18], 4.0)
+    np.testing.assert_array_equal(out[2:13, 2:9], 1.0)

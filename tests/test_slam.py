@@ -331,7 +331,9 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.opacity_reset=1.5", "refine.opacity_reset"), ("refine.max_views=0", "refine.max_views"),
                      ("refine.reseed_depth_diff=0", "refine.reseed_depth_diff"), ("refine.wide_reseed=2", "refine.wide_reseed"),
                      ("refine.final_w_depth=-1", "refine.final_w_depth"), ("refine.final_w_depth=nan", "refine.final_w_depth"),
-                     ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve")):
+                     ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve"),
+                     ("mapping.carve=-0.1", "mapping.carve"), ("mapping.carve=nan", "mapping.carve"),
+                     ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0] and not out.exists()

@@ -39,7 +39,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   max_age: 60             # ... and are at most this many frames old
   rigid: true             # also the rigid-flow residual against the map's depth (motion along epipolar lines)
   rigid_px: 2.0           # residual threshold: max(rigid_px, rigid_factor x median residual)
-  rigid_factor: 3.0
+  rigid_factor: 3.0       # (online; the offline rounds use refine.remask_rigid_factor)
   photo_th: 0.3           # ... and its colour disagrees with the rigid warp by this many grey std
   map_scale: 0.5          # the map is rendered for these tests at this fraction of the working size
   depth_tolerance: 0.0    # > 0: ... and no static point within this inverse-depth fraction of the map's explains it (measured worse: off)
@@ -102,6 +102,9 @@ mapping:
   occ_gain: 10.0          # a slot is drawn in proportion to 1 + occ_gain x its occluded-area fraction
   prune_opacity: 0.005
   prune_relative_size: 0.2
+  carve: 0.3              # online free-space carving: after each keyframe, Gaussians nearer than 0.7x a
+                          # keyframe's confident static pseudo-depth (it saw through them) are removed,
+                          # both ways against the last 8 keyframes (a mover the masks missed; 0: off)
 ba:
   enabled: true           # final bundle adjustment of the keyframe poses on flow tracks
   with_depth_prior: false # also in RGB-D / depth-prior mode (it ignores the depth: worse there)
@@ -112,6 +115,8 @@ refine:
   remask_rounds: 3        # then rounds of: masks recomputed against the refined map at the final poses,
                           # Gaussians seeded inside them removed, remask_iters more refinement (0: online masks)
   remask_iters: 300       # ... in each round but the last
+  remask_rigid_factor: 2.0  # the rounds' masks.rigid_factor: the refined map's static residual is
+                          # tighter than the online map's (see README, offline mask rounds)
   final_iters: 1200       # ... in the last round (the final fit, after an opacity reset; its masks come before it)
   views: all              # the refinement fits every tracked frame off its mask (keyframes: keyframes only)
   opacity_reset: 0.01     # the first and the final refinement (if >= 300 iterations) start with every opacity clipped to this
