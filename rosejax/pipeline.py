@@ -11,7 +11,9 @@ walker (BA, a refinement and a mask round included) wrote identical trajectories
 masks. Not always so on teddy_walker_dev: of three runs of one version, two (each beside another
 run) wrote identical outputs and one (beside pytest) diverged after the sixth backfill event
 (ATE 1.21 / 1.40 cm); the source is not found (the native kernels, seeds and iteration orders
-were checked).
+were checked). On another CPU (an AMD EPYC) three runs, two side by side, were identical, but far
+from those (3.27 cm): across machines small float differences take the keyframe bundle adjustment
+into another of its minima of equal reprojection error (README, "Dynamic scenes").
 """
 
 from __future__ import annotations
