@@ -559,7 +559,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         keyframes.append(i)
         kf_store.append([np.asarray(inp.rgb), depth, conf, static])
         if carve > 0:
-            carve_seen_through(i, np.asarray(out.w2c, np.float64))
+            carve_seen_through(i, np.asarray(out.w2c, np.float64), depth, conf)
         masker.add_keyframe(i, rgb, depth * static, np.asarray(out.w2c, np.float64))
         affine = np.asarray(out.affine, np.float64)
         return out
@@ -609,27 +609,25 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             log(f"backfill: masks of {len(changed)} earlier frames grew; {removed} Gaussians seeded on the mover removed")
 
     carve = float(cfg["mapping"]["carve"])
-    carve_views: list[tuple[np.ndarray, np.ndarray]] = []  # (w2c, carving depth) of the recent keyframes
-    carved = [0]
+    carve_views: list[tuple[np.ndarray, np.ndarray]] = []  # (w2c, carving depth) of the last keyframes
+    carved = 0
 
-    def carve_seen_through(i, w2c_k):
+    def carve_seen_through(i, w2c_k, depth, conf):
         """Online free-space carving (mapping.seen_through) after keyframe i was mapped: its
-        confident static pseudo-depth against the Gaussians of the others, the last
-        CARVE_KEYFRAMES keyframes' against those it spawned."""
-        nonlocal state
-        k = kf_store[-1]
-        d_k = carving_depth(k[1], k[2], CARVE_MIN_CONFIDENCE, max(0, int(round(CARVE_EDGE_PX * px))))
-        old = carve_views[-CARVE_KEYFRAMES:]
-        Ts = np.stack([T for T, _ in old]) if old else np.zeros((0, 4, 4))
-        ds = np.stack([d for _, d in old]) if old else np.zeros((0, h, w), np.float32)
+        confident pseudo-depth (``conf`` is zero on its mask) against the Gaussians of the others,
+        the last CARVE_KEYFRAMES keyframes' against those it spawned."""
+        nonlocal state, carve_views, carved
+        d_k = carving_depth(depth, conf, CARVE_MIN_CONFIDENCE, max(0, int(round(CARVE_EDGE_PX * px))))
+        Ts = np.stack([T for T, _ in carve_views]) if carve_views else np.zeros((0, 4, 4))
+        ds = np.stack([d for _, d in carve_views]) if carve_views else np.zeros((0, h, w), np.float32)
         pool = state.pool
         hit = seen_through(pool.gaussians.means, pool.anchor, jnp.int32(i), jnp.asarray(w2c_k, jnp.float32),
                            jnp.asarray(d_k), jnp.asarray(Ts, jnp.float32), jnp.asarray(ds), jnp.asarray(K, jnp.float32),
                            jnp.float32(carve))
         hit = hit & pool.active
-        carved[0] += int(jnp.sum(hit))
+        carved += int(jnp.sum(hit))
         state = eqx.tree_at(lambda s_: s_.pool, state, pool.with_active(pool.active & ~hit))
-        carve_views.append((w2c_k, d_k))
+        carve_views = (carve_views + [(w2c_k, d_k)])[-CARVE_KEYFRAMES:]
 
     kf_slot: dict[int, int] = {}
     static0 = (~motion_mask(first, cache.rgb(first), np.eye(4))).astype(np.float32)
@@ -729,7 +727,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         raise InputError(f"{seq.path}: fewer than 2 usable frames")
 
     if carve > 0:
-        log(f"online free-space carving: {carved[0]} Gaussians that a keyframe saw through removed")
+        log(f"online free-space carving: {carved} Gaussians that a keyframe saw through removed")
 
     # --- global bundle adjustment of the keyframes (flow tracks), then the photometric refinement;
     # the other frames keep their pose relative to their reference keyframe, Gaussians move with
@@ -926,11 +924,11 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     # their keyframe seeded inside the new masks removed, the map refined with the new masks
     masks_out = dict(masker.masks)
     timings["remask"] = 0.0
+    mcfg_rounds = dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"]))
     for r in range(rounds):
         t0 = time.perf_counter()
         tracked = [int(t) for t in np.flatnonzero(ok)]
-        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final,
-                              dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"])))
+        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final, mcfg_rounds)
         K_f = jnp.asarray(np.asarray(cam_final.K), jnp.float32)
         active = pool.active
         for s_, (k, c) in enumerate(zip(keyframes, kf_c2w)):
