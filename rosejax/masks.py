@@ -83,6 +83,9 @@ BACKFILL_MAX_LAB_DISTANCE: float = 25.0
 #: ... or where the carried region's mean Lab colour drifted this far from the mover's at
 #: confirmation
 BACKFILL_MAX_MEAN_DRIFT: float = 12.0
+#: ... or (masks.backfill_map) where the static map's render agrees with more than this fraction
+#: of the carried region: the map holds it, so it is static scene there
+BACKFILL_MAX_MAP_AGREEMENT: float = 0.5
 #: a confirmed track stays permanent within this many pixels (at 320 wide) of fb-consistent flow
 TRACK_VALID_PX: float = 2.0
 #: a new mover region must be this many times min_region to be carried back
@@ -159,6 +162,15 @@ class MaskConfig:
     #: ... and only where the frame's colour disagrees with the rigid warp of the reference by
     #: this many standard deviations of the grey image (kills the flow's halo around movers)
     photo_th: float = 0.3
+    #: ... or with the static map's render at the frame's pose. The reference frame shows the
+    #: mover too: inside a slow mover with coarse texture its colour at the rigid landing spot is
+    #: still the mover's, the map's is the background's. For a map that is good where the mover
+    #: is not (the offline rounds'); the online map is not (more false alarms, see README)
+    map_photo: bool = False
+    #: the backfill also stops at frames whose static-map render reproduces the carried region
+    #: (a static object flagged after a pose error is not painted onto the frames before it);
+    #: like map_photo, for a map that holds the static scene (the rounds', not the online one)
+    backfill_map: bool = False
     #: the pipeline renders the static map for these tests at this fraction of the working size
     #: (the masker takes the map's depth and colour at any size and resizes them)
     map_scale: float = 0.5
@@ -204,6 +216,8 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(0 <= cfg.dilate_px <= 32, "dilate_px", "an integer in 0..32")
     need(cfg.flow_preset in flowmod.PRESETS, "flow_preset", ", ".join(flowmod.PRESETS))
     need(cfg.f_method in F_METHODS, "f_method", ", ".join(F_METHODS))
+    need(isinstance(cfg.map_photo, bool), "map_photo", "true or false")
+    need(isinstance(cfg.backfill_map, bool), "backfill_map", "true or false")
 
 
 # --- pure JAX kernels --------------------------------------------------------------------------
@@ -633,6 +647,8 @@ class MotionMasker:
         self.masks: dict[int, np.ndarray] = {}
         #: frame -> its CIE Lab image (uint8), for the backfill's appearance check
         self.lab: dict[int, np.ndarray] = {}
+        #: frame -> where the static map's render agreed with it (masks.backfill_map)
+        self.map_agree: dict[int, np.ndarray] = {}
         self.min_pixels = int(round(cfg.min_region * self.w * self.h))
         s = OVERLAP_SUBSAMPLE
         self.K_small = self.K.copy()
@@ -671,7 +687,7 @@ class MotionMasker:
 
     # -- one frame --
     def _evidence(self, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None,
-                  w2c_t: np.ndarray, ref_masks: list, has_global: bool):
+                  w2c_t: np.ndarray, ref_masks: list, has_global: bool, map_rgb: np.ndarray | None = None):
         """Flows I_t -> each reference (rgb, w2c), F per flow, per-reference evidence (R, H, W)
         bool: the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test when I_t has a
         map depth; then the long-term keyframe's reveal veto on the local references."""
@@ -701,6 +717,9 @@ class MotionMasker:
                 jnp.asarray(smoothed_gray(rgb)), jnp.asarray(np.stack([smoothed_gray(im) for im, _ in refs])),
                 split=cfg.depth_tolerance > 0))
             seen = np.zeros((self.h, self.w), bool)
+            differs = np.zeros((self.h, self.w), bool)
+            if cfg.map_photo and map_rgb is not None:
+                differs = (depth > 0) & ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
             for r, fl in enumerate(flows):
                 fin = np.isfinite(res[r]) & fl.valid
                 if fin.sum() < 0.05 * fin.size:
@@ -708,7 +727,7 @@ class MotionMasker:
                 # the static scene's residual (pose and depth errors) sets the scale
                 thr = max(cfg.rigid_px * self.px, cfg.rigid_factor * float(np.median(res[r][fin])))
                 consistent = fl.fb_error < np.maximum(flowmod.FB_THRESHOLD_PX, RIGID_FB_RATIO * res[r])
-                moving = np.isfinite(res[r]) & (res[r] >= thr) & consistent & (photo[r] >= cfg.photo_th)
+                moving = np.isfinite(res[r]) & (res[r] >= thr) & consistent & ((photo[r] >= cfg.photo_th) | differs)
                 if cfg.depth_tolerance > 0:
                     # a flow that a static point at a depth near the map's explains is the map's
                     # depth error, not motion (a near object seen with a poor monocular depth)
@@ -756,7 +775,7 @@ class MotionMasker:
             refs.append((im, T))
             ref_masks.append(self.masks.get(f))
             names.append(f"local{t - f}")
-        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global")
+        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global", map_rgb)
         tex = textured(rgb)
         votes = ev.sum(axis=0) if len(refs) else np.zeros((self.h, self.w), int)
         raw = drop_small((votes >= min(cfg.min_votes, len(refs))) & tex, self.min_pixels) if len(refs) else blank
@@ -773,8 +792,11 @@ class MotionMasker:
                 for old in [f for f in self.back_flows if f < t - cfg.max_backfill]:
                     del self.back_flows[old]
                     self.lab.pop(old, None)
+                    self.map_agree.pop(old, None)
         if cfg.backfill:
             self.lab[t] = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
+            if cfg.backfill_map and map_rgb is not None and depth is not None:
+                self.map_agree[t] = map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
         if cfg.track and prev_idx is not None and self.prev_strength is not None and self.prev_frame == f_prev:
             carried = carry(self.prev_strength, fl.flow)
             count = carry(self.prev_count, fl.flow)
@@ -860,12 +882,15 @@ class MotionMasker:
             # the object must still be there. Each carried pixel must look like the pixel of the later
             # frame it was carried from (stops at the frame where a mover appeared), and the region
             # must keep the mover's mean colour (stops where a mover that walked in has slid out of
-            # the carried region, which then lies on background); a chair that stood still passes both
+            # the carried region, which then lies on background); a chair that stood still passes both.
+            # With backfill_map, the static map must not reproduce the region there either
             if f_prev in self.lab:
                 if f in self.lab and carry_mismatch(self.lab[f_prev], self.lab[f], fw, m) > BACKFILL_MAX_LAB_DISTANCE:
                     break
                 if look is not None and np.linalg.norm(self.lab[f_prev][m].mean(0) - look) > BACKFILL_MAX_MEAN_DRIFT:
                     break
+            if f_prev in self.map_agree and self.map_agree[f_prev][m].mean() > BACKFILL_MAX_MAP_AGREEMENT:
+                break
             old = self.masks[f_prev]
             if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass
                 self.masks[f_prev] = old | m

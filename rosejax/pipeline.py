@@ -145,6 +145,10 @@ def validate_config(cfg: dict) -> None:
     need(isinstance(cfg["mapping"]["carve"], (int, float)) and math.isfinite(cfg["mapping"]["carve"])
          and 0.0 <= cfg["mapping"]["carve"] < 1.0, "mapping.carve", "a fraction in [0, 1) (0: off)")
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
+    need(isinstance(cfg["refine"]["remask_trust_map"], bool), "refine.remask_trust_map", "true or false")
+    need(isinstance(cfg["ba"]["span"], int) and 1 <= cfg["ba"]["span"] <= 16, "ba.span", "an integer in 1..16")
+    need(isinstance(cfg["ba"]["coarse_span"], int) and 0 <= cfg["ba"]["coarse_span"] <= 16, "ba.coarse_span",
+         "an integer in 0..16 (0: off)")
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
     need(isinstance(cfg["refine"]["remask_rigid_factor"], (int, float))
@@ -750,12 +754,22 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
         span = int(cfg["ba"]["span"])
         fix_focal = focal_source == "calibration" or not cfg["ba"]["focal"]
         try:
-            # 1) the keyframes (wide baselines) on their flow tracks
-            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"],
-                                           masks=[k[3] < 0.5 for k in kf_store])
+            # 1) the keyframes (wide baselines) on their flow tracks: first over the coarse span,
+            # whose longer tracks tie the chain's scale (its solution hardly depends on the start),
+            # then over the span from there (the short tracks' minima are many and equally deep:
+            # teddy_walker_dev, one run's keyframes: 3.14 cm from the online poses, 1.69 cm from
+            # the span-5 solution, rms 0.41 / 0.40 px; tum_fr3_teddy 1.65 cm either way)
+            kf_masks = [k[3] < 0.5 for k in kf_store]
+            w2c_start, K_start = np.stack([_invert(c) for c in kf_c2w]), K
+            coarse = int(cfg["ba"]["coarse_span"])
+            if coarse > span:
+                stars_c = twoview.keyframe_stars(images, keyframes, coarse, preset=cfg["flow"]["preset"], masks=kf_masks)
+                w2c_start, K_start, rms_c, _ = twoview.bundle_adjust_poses(stars_c, keyframes, w2c_start, K,
+                                                                           fix_focal=fix_focal)
+                log(f"bundle adjustment over span {coarse} first: rms {rms_c:.2f} px")
+            stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"], masks=kf_masks)
             w2c_kf, K_ba, rms, n_obs, structure = twoview.bundle_adjust_poses(
-                stars, keyframes, np.stack([_invert(c) for c in kf_c2w]), K, fix_focal=fix_focal,
-                return_structure=True)
+                stars, keyframes, w2c_start, K_start, fix_focal=fix_focal, return_structure=True)
             kf_ba = {k: _invert(T) for k, T in zip(keyframes, w2c_kf)}
             # 2) every other frame: motion-only PnP against the adjusted points of its reference
             # keyframe, observed through its flow from that keyframe on the same grid (a joint
@@ -924,7 +938,9 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     # their keyframe seeded inside the new masks removed, the map refined with the new masks
     masks_out = dict(masker.masks)
     timings["remask"] = 0.0
-    mcfg_rounds = dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"]))
+    trust_map = bool(cfg["refine"]["remask_trust_map"])
+    mcfg_rounds = dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"]),
+                                      map_photo=trust_map, backfill_map=trust_map)
     for r in range(rounds):
         t0 = time.perf_counter()
         tracked = [int(t) for t in np.flatnonzero(ok)]

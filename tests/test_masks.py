@@ -207,7 +207,8 @@ def test_config_validation():
     with pytest.raises(InputError, match="masks.segments"):
         masks.validate_mask_config(masks.MaskConfig(segments="sam"))
     for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan")),
-                     ("map_scale", 0.0), ("map_scale", float("nan")), ("f_method", "lmeds")):
+                     ("map_scale", 0.0), ("map_scale", float("nan")), ("f_method", "lmeds"), ("map_photo", "yes"),
+                     ("backfill_map", 1)):
         with pytest.raises(InputError, match=f"masks.{key}"):
             masks.validate_mask_config(masks.MaskConfig(**{key: bad}))
 
@@ -231,15 +232,15 @@ def _shift(img, dx, dy):
                           borderMode=cv2.BORDER_REFLECT)
 
 
-def _scene(n, mover_start, speed_px, size=44, appear=0):
+def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4):
     """A textured fronto-parallel wall at depth 2 seen by a camera translating along x, and a
     textured square on the wall (a poster) that stays still until ``mover_start``, then slides
     DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines). Before frame
-    ``appear`` there is no poster (bare wall). Returns K, frames, w2c poses, depths (the wall),
+    ``appear`` there is no poster (bare wall); ``coarse``: the poster's texture grain in px. Returns K, frames, w2c poses, depths (the wall),
     GT masks."""
     K = _K(W, H, FOCAL)
     wall = _texture(H, W, 1)
-    patch = _texture(size, size, 2, scale=4)
+    patch = _texture(size, size, 2, scale=coarse)
     frames, poses, depths, gts = [], [], [], []
     for t in range(n):
         tx = 0.004 * t  # metres: 0.3 px per frame of parallax at depth 2
@@ -291,6 +292,30 @@ def test_masker_finds_a_mover_and_spares_the_static_wall():
     assert not any(v.any() for v in off.masks.values())
 
 
+
+def test_map_photo_fills_a_slow_coarse_mover_that_the_reference_frames_hide():
+    """A poster with coarse texture sliding 1 px per frame: at the rigid landing spot the
+    reference frames still show the poster, so its colour agrees there and only the poster's
+    edges count as evidence. Against the static map's render (the bare wall) the whole poster
+    disagrees: masks.map_photo raises the evidence's recall, and the wall, which the map
+    renders as it is, stays clean."""
+    n = 14
+    K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=1.0, coarse=12)
+    _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=1.0, appear=n)  # the map's render: no poster
+    evidence_only = dict(segments="none", track=False, backfill=False, dilate_px=0)
+    got = {}
+    for mp in (False, True):
+        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(map_photo=mp, **evidence_only))
+        for t in range(n):
+            m(t, frames[t], poses[t], depths[t], walls[t])
+            if t % 4 == 0:
+                m.add_keyframe(t, frames[t], depths[t], poses[t])
+        got[mp] = m.masks
+    recall = {mp: np.mean([(got[mp][t] & gts[t]).sum() / gts[t].sum() for t in range(6, n)]) for mp in got}
+    false_pos = np.mean([(got[True][t] & ~gts[t]).mean() for t in range(6, n)])
+    assert recall[True] > recall[False] + 0.1, recall
+    assert false_pos < 0.03, false_pos
+
 def test_masker_takes_a_half_size_map_view():
     """The pipeline renders the map at masks.map_scale of the frame's size: the masker resizes
     its depth (nearest) and colour to the frame's, and still finds the mover."""
@@ -321,6 +346,28 @@ def test_masker_backfills_a_long_term_mover():
     m0 = _run(K, frames, poses, depths, backfill=False)
     assert np.mean([(m0.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]) < 0.2
 
+
+
+def test_backfill_map_stops_where_the_static_map_holds_the_region():
+    """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that holds the
+    still poster (its render is the frame itself before the move) says it was static scene then:
+    nothing is carried back into frames 2-7. A map of the bare wall does not hold it: the
+    backfill reaches back as without the check."""
+    n = 16
+    K, frames, poses, depths, gts = _scene(n, mover_start=8, speed_px=2.0)
+    _, walls, _, _, _ = _scene(n, mover_start=8, speed_px=2.0, appear=n)
+    still = [frames[t] if t < 8 else walls[t] for t in range(n)]
+
+    def before(renders, **cfg):
+        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(backfill_map=True, **cfg))
+        for t in range(n):
+            m(t, frames[t], poses[t], depths[t], renders[t])
+            if t % 4 == 0:
+                m.add_keyframe(t, frames[t], depths[t], poses[t])
+        return np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)])
+
+    assert before(walls) > 0.35
+    assert before(still) < 0.05
 
 def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
     """A poster that appears at frame 8 and slides at once: the backfill must not carry its mask

@@ -333,7 +333,9 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.final_w_depth=-1", "refine.final_w_depth"), ("refine.final_w_depth=nan", "refine.final_w_depth"),
                      ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve"),
                      ("mapping.carve=-0.1", "mapping.carve"), ("mapping.carve=nan", "mapping.carve"),
-                     ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor")):
+                     ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor"),
+                     ("refine.remask_trust_map=2", "refine.remask_trust_map"), ("masks.map_photo=maybe", "masks.map_photo"),
+                     ("ba.coarse_span=-1", "ba.coarse_span"), ("ba.span=0", "ba.span")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0] and not out.exists()

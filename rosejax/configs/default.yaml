@@ -41,6 +41,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   rigid_px: 2.0           # residual threshold: max(rigid_px, rigid_factor x median residual)
   rigid_factor: 3.0       # (online; the offline rounds use refine.remask_rigid_factor)
   photo_th: 0.3           # ... and its colour disagrees with the rigid warp by this many grey std
+  map_photo: false        # ... or with the static map's render (online: off; the rounds: refine.remask_trust_map)
   map_scale: 0.5          # the map is rendered for these tests at this fraction of the working size
   depth_tolerance: 0.0    # > 0: ... and no static point within this inverse-depth fraction of the map's explains it (measured worse: off)
   reveal: true            # pixels the long-term keyframe saw as static background are not motion
@@ -59,6 +60,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   flow_preset: fast
   f_method: usac_fast     # F per reference: usac_fast, ransac (OpenCV classic: ~15 ms per frame faster, worse ATE on `moved`) or magsac
   backfill: true          # a new mover's mask is carried back through earlier frames (long-term case)
+  backfill_map: false     # ... not through frames whose static-map render reproduces it (the rounds: refine.remask_trust_map)
   max_backfill: 120
 keyframes:
   flow_px: 10.0           # new keyframe when the median flow from the last one exceeds this
@@ -109,6 +111,8 @@ ba:
   enabled: true           # final bundle adjustment of the keyframe poses on flow tracks
   with_depth_prior: false # also in RGB-D / depth-prior mode (it ignores the depth: worse there)
   span: 3                 # each keyframe is matched to the next 3 (direct flows)
+  coarse_span: 5          # ... after a first adjustment over the next 5 (its longer tracks tie the
+                          # chain's scale; the span-3 minima depend on the start; 0 or <= span: off)
   focal: false            # also refine f (self-calibrated only); on teddy it moved f from -0.7 % to +5.2 %
 refine:
   iters: 600              # photometric refinement iterations over the refinement views (0: off)
@@ -117,6 +121,9 @@ refine:
   remask_iters: 300       # ... in each round but the last
   remask_rigid_factor: 2.0  # the rounds' masks.rigid_factor: the refined map's static residual is
                           # tighter than the online map's (see README, offline mask rounds)
+  remask_trust_map: true  # the rounds take the refined map for the static scene: masks.map_photo (colour
+                          # evidence against its render too) and masks.backfill_map (teddy_walker_dev
+                          # round-3 replay: IoU 0.64 -> 0.73; tum_fr3_teddy: 6.2 % -> 1.8 % masked)
   final_iters: 1200       # ... in the last round (the final fit, after an opacity reset; its masks come before it)
   views: all              # the refinement fits every tracked frame off its mask (keyframes: keyframes only)
   opacity_reset: 0.01     # the first and the final refinement (if >= 300 iterations) start with every opacity clipped to this
