@@ -763,10 +763,14 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
             w2c_start, K_start = np.stack([_invert(c) for c in kf_c2w]), K
             coarse = int(cfg["ba"]["coarse_span"])
             if coarse > span:
-                stars_c = twoview.keyframe_stars(images, keyframes, coarse, preset=cfg["flow"]["preset"], masks=kf_masks)
-                w2c_start, K_start, rms_c, _ = twoview.bundle_adjust_poses(stars_c, keyframes, w2c_start, K,
-                                                                           fix_focal=fix_focal)
-                log(f"bundle adjustment over span {coarse} first: rms {rms_c:.2f} px")
+                try:
+                    stars_c = twoview.keyframe_stars(images, keyframes, coarse, preset=cfg["flow"]["preset"],
+                                                     masks=kf_masks)
+                    w2c_start, K_start, rms_c, _ = twoview.bundle_adjust_poses(stars_c, keyframes, w2c_start, K,
+                                                                               fix_focal=fix_focal)
+                    log(f"bundle adjustment over span {coarse} first: rms {rms_c:.2f} px")
+                except InputError as err:  # the span-3 adjustment still runs, from the online poses
+                    log(f"warning: bundle adjustment over span {coarse} skipped: {err}")
             stars = twoview.keyframe_stars(images, keyframes, span, preset=cfg["flow"]["preset"], masks=kf_masks)
             w2c_kf, K_ba, rms, n_obs, structure = twoview.bundle_adjust_poses(
                 stars, keyframes, w2c_start, K_start, fix_focal=fix_focal, return_structure=True)
