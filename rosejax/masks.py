@@ -687,10 +687,11 @@ class MotionMasker:
 
     # -- one frame --
     def _evidence(self, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None,
-                  w2c_t: np.ndarray, ref_masks: list, has_global: bool, map_rgb: np.ndarray | None = None):
+                  w2c_t: np.ndarray, ref_masks: list, has_global: bool, agree: np.ndarray | None = None):
         """Flows I_t -> each reference (rgb, w2c), F per flow, per-reference evidence (R, H, W)
         bool: the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test when I_t has a
-        map depth; then the long-term keyframe's reveal veto on the local references."""
+        map depth; then the long-term keyframe's reveal veto on the local references. ``agree``:
+        where the static map's render matches I_t (:func:`map_agrees`), or None."""
         cfg = self.cfg
         flows, valid, Fs = [], [], []
         if not refs:
@@ -717,9 +718,7 @@ class MotionMasker:
                 jnp.asarray(smoothed_gray(rgb)), jnp.asarray(np.stack([smoothed_gray(im) for im, _ in refs])),
                 split=cfg.depth_tolerance > 0))
             seen = np.zeros((self.h, self.w), bool)
-            differs = np.zeros((self.h, self.w), bool)
-            if cfg.map_photo and map_rgb is not None:
-                differs = (depth > 0) & ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
+            differs = (depth > 0) & ~agree if cfg.map_photo and agree is not None else np.zeros((self.h, self.w), bool)
             for r, fl in enumerate(flows):
                 fin = np.isfinite(res[r]) & fl.valid
                 if fin.sum() < 0.05 * fin.size:
@@ -760,6 +759,9 @@ class MotionMasker:
         if not cfg.enabled:
             self.masks[t] = blank
             return MaskResult(blank, -1, {"dynamic": 0.0, "ms": 0.0})
+        # where the static map's render matches the frame: once per frame for the colour evidence
+        # (map_photo), the backfill's stop (backfill_map) and the permanent-track check
+        agree = map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th) if map_rgb is not None and depth is not None else None
         refs, names, ref_masks = [], [], []
         lt = -1
         if cfg.long_term:
@@ -775,7 +777,7 @@ class MotionMasker:
             refs.append((im, T))
             ref_masks.append(self.masks.get(f))
             names.append(f"local{t - f}")
-        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global", map_rgb)
+        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global", agree)
         tex = textured(rgb)
         votes = ev.sum(axis=0) if len(refs) else np.zeros((self.h, self.w), int)
         raw = drop_small((votes >= min(cfg.min_votes, len(refs))) & tex, self.min_pixels) if len(refs) else blank
@@ -795,8 +797,8 @@ class MotionMasker:
                     self.map_agree.pop(old, None)
         if cfg.backfill:
             self.lab[t] = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
-            if cfg.backfill_map and map_rgb is not None and depth is not None:
-                self.map_agree[t] = map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
+            if cfg.backfill_map and agree is not None:
+                self.map_agree[t] = agree
         if cfg.track and prev_idx is not None and self.prev_strength is not None and self.prev_frame == f_prev:
             carried = carry(self.prev_strength, fl.flow)
             count = carry(self.prev_count, fl.flow)
@@ -810,10 +812,10 @@ class MotionMasker:
             # on consistent pixels only, 4.7 % / 0.72 within TRACK_VALID_PX of them
             r = max(1, int(round(TRACK_VALID_PX * self.px)))
             permanent &= cv2.dilate(fl.valid.astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8)) > 0
-            if map_rgb is not None and depth is not None:
+            if agree is not None:
                 # ... unless the static map agrees with what is seen there (a false alarm that
                 # got confirmed must not stay forever)
-                permanent &= ~map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th)
+                permanent &= ~agree
             carried = np.where(permanent, carried, carried * cfg.track_decay)
 
         n_seg = 0

@@ -236,8 +236,8 @@ def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4):
     """A textured fronto-parallel wall at depth 2 seen by a camera translating along x, and a
     textured square on the wall (a poster) that stays still until ``mover_start``, then slides
     DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines). Before frame
-    ``appear`` there is no poster (bare wall); ``coarse``: the poster's texture grain in px. Returns K, frames, w2c poses, depths (the wall),
-    GT masks."""
+    ``appear`` there is no poster (bare wall); ``coarse``: the poster's texture grain in px.
+    Returns K, frames, w2c poses, depths (the wall), GT masks."""
     K = _K(W, H, FOCAL)
     wall = _texture(H, W, 1)
     patch = _texture(size, size, 2, scale=coarse)
@@ -292,7 +292,6 @@ def test_masker_finds_a_mover_and_spares_the_static_wall():
     assert not any(v.any() for v in off.masks.values())
 
 
-
 def test_map_photo_fills_a_slow_coarse_mover_that_the_reference_frames_hide():
     """A poster with coarse texture sliding 1 px per frame: at the rigid landing spot the
     reference frames still show the poster, so its colour agrees there and only the poster's
@@ -315,6 +314,7 @@ def test_map_photo_fills_a_slow_coarse_mover_that_the_reference_frames_hide():
     false_pos = np.mean([(got[True][t] & ~gts[t]).mean() for t in range(6, n)])
     assert recall[True] > recall[False] + 0.1, recall
     assert false_pos < 0.03, false_pos
+
 
 def test_masker_takes_a_half_size_map_view():
     """The pipeline renders the map at masks.map_scale of the frame's size: the masker resizes
@@ -347,7 +347,6 @@ def test_masker_backfills_a_long_term_mover():
     assert np.mean([(m0.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]) < 0.2
 
 
-
 def test_backfill_map_stops_where_the_static_map_holds_the_region():
     """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that holds the
     still poster (its render is the frame itself before the move) says it was static scene then:
@@ -358,8 +357,8 @@ def test_backfill_map_stops_where_the_static_map_holds_the_region():
     _, walls, _, _, _ = _scene(n, mover_start=8, speed_px=2.0, appear=n)
     still = [frames[t] if t < 8 else walls[t] for t in range(n)]
 
-    def before(renders, **cfg):
-        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(backfill_map=True, **cfg))
+    def before(renders):
+        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(backfill_map=True))
         for t in range(n):
             m(t, frames[t], poses[t], depths[t], renders[t])
             if t % 4 == 0:
