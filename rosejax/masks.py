@@ -171,6 +171,12 @@ class MaskConfig:
     #: (a static object flagged after a pose error is not painted onto the frames before it);
     #: like map_photo, for a map that holds the static scene (the rounds', not the online one)
     backfill_map: bool = False
+    #: no evidence, and no track carried, where the static map's render reproduces the frame:
+    #: background that a mover has just uncovered (the local references show the mover at its
+    #: rigid landing spot, so their colour test fires there) is static when the map holds it.
+    #: For a map cleared of the mover (the rounds' after the first: the first one's map still
+    #: holds the mover's remnants, and the veto then takes the mover too, see README)
+    map_veto: bool = False
     #: the pipeline renders the static map for these tests at this fraction of the working size
     #: (the masker takes the map's depth and colour at any size and resizes them)
     map_scale: float = 0.5
@@ -218,6 +224,7 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(cfg.f_method in F_METHODS, "f_method", ", ".join(F_METHODS))
     need(isinstance(cfg.map_photo, bool), "map_photo", "true or false")
     need(isinstance(cfg.backfill_map, bool), "backfill_map", "true or false")
+    need(isinstance(cfg.map_veto, bool), "map_veto", "true or false")
 
 
 # --- pure JAX kernels --------------------------------------------------------------------------
@@ -741,6 +748,8 @@ class MotionMasker:
                                           cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1) == 0
             if has_global and cfg.reveal:
                 ev[1:] &= ~seen[None]
+        if cfg.map_veto and agree is not None:
+            ev &= ~agree[None]
         return flows, ev
 
     def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
@@ -817,6 +826,8 @@ class MotionMasker:
                 # got confirmed must not stay forever)
                 permanent &= ~agree
             carried = np.where(permanent, carried, carried * cfg.track_decay)
+            if cfg.map_veto and agree is not None:
+                carried = np.where(agree, 0.0, carried)  # ... nor is the track carried onto it
 
         n_seg = 0
         if cfg.segments == "superpixel":

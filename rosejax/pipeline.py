@@ -146,6 +146,8 @@ def validate_config(cfg: dict) -> None:
          and 0.0 <= cfg["mapping"]["carve"] < 1.0, "mapping.carve", "a fraction in [0, 1) (0: off)")
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
     need(isinstance(cfg["refine"]["remask_trust_map"], bool), "refine.remask_trust_map", "true or false")
+    need(isinstance(cfg["refine"]["remask_veto_from"], int) and 0 <= cfg["refine"]["remask_veto_from"] <= 10,
+         "refine.remask_veto_from", "a round number in 0..10 (0: never)")
     need(isinstance(cfg["ba"]["span"], int) and 1 <= cfg["ba"]["span"] <= 16, "ba.span", "an integer in 1..16")
     need(isinstance(cfg["ba"]["coarse_span"], int) and 0 <= cfg["ba"]["coarse_span"] <= 16, "ba.coarse_span",
          "an integer in 0..16 (0: off)")
@@ -945,10 +947,13 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     trust_map = bool(cfg["refine"]["remask_trust_map"])
     mcfg_rounds = dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"]),
                                       map_photo=trust_map, backfill_map=trust_map)
+    veto_from = int(cfg["refine"]["remask_veto_from"])
     for r in range(rounds):
         t0 = time.perf_counter()
         tracked = [int(t) for t in np.flatnonzero(ok)]
-        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final, mcfg_rounds)
+        veto = trust_map and 0 < veto_from <= r + 1
+        new = remask_with_map(tracked, cache.rgb, c2w, keyframes, pool, cam_final,
+                              dataclasses.replace(mcfg_rounds, map_veto=veto))
         K_f = jnp.asarray(np.asarray(cam_final.K), jnp.float32)
         active = pool.active
         for s_, (k, c) in enumerate(zip(keyframes, kf_c2w)):

@@ -208,7 +208,7 @@ def test_config_validation():
         masks.validate_mask_config(masks.MaskConfig(segments="sam"))
     for key, bad in (("seg_band_px", 0.0), ("seg_scale", 2.0), ("seg_iters", 0), ("depth_tolerance", float("nan")),
                      ("map_scale", 0.0), ("map_scale", float("nan")), ("f_method", "lmeds"), ("map_photo", "yes"),
-                     ("backfill_map", 1)):
+                     ("backfill_map", 1), ("map_veto", "on")):
         with pytest.raises(InputError, match=f"masks.{key}"):
             masks.validate_mask_config(masks.MaskConfig(**{key: bad}))
 
@@ -314,6 +314,35 @@ def test_map_photo_fills_a_slow_coarse_mover_that_the_reference_frames_hide():
     false_pos = np.mean([(got[True][t] & ~gts[t]).mean() for t in range(6, n)])
     assert recall[True] > recall[False] + 0.1, recall
     assert false_pos < 0.03, false_pos
+
+
+def test_map_veto_clears_the_background_a_mover_uncovers():
+    """A poster sliding down the wall uncovers a strip of wall behind it each frame: the local
+    references show the poster at the strip's rigid landing spot, so the colour test and the
+    track mark it. A static map that renders the wall there says it is static (masks.map_veto):
+    the false alarms around the poster shrink, the poster itself (which the wall's render does
+    not reproduce) stays masked."""
+    n = 16
+    K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=2.0)
+    _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=2.0, appear=n)  # the map: the bare wall
+    got = {}
+    for veto in (False, True):
+        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(map_photo=True, map_veto=veto))
+        for t in range(n):
+            m(t, frames[t], poses[t], depths[t], walls[t])
+            if t % 4 == 0:
+                m.add_keyframe(t, frames[t], depths[t], poses[t])
+        got[veto] = m.masks
+    false_pos = {v: np.mean([(got[v][t] & ~gts[t]).sum() / gts[t].sum() for t in range(6, n)]) for v in got}
+    recall = np.mean([(got[True][t] & gts[t]).sum() / gts[t].sum() for t in range(6, n)])
+    assert false_pos[False] > 0.1, false_pos  # the uncovered strip is flagged without the veto
+    assert false_pos[True] < 0.5 * false_pos[False], false_pos
+    assert recall > 0.75, recall
+    # without a map view the veto has nothing to go on: the masks are those of the plain masker
+    plain = _run(K, frames, poses, depths, map_veto=True)
+    ref = _run(K, frames, poses, depths)
+    for t in range(n):
+        np.testing.assert_array_equal(plain.masks[t], ref.masks[t])
 
 
 def test_masker_takes_a_half_size_map_view():

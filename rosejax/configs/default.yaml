@@ -61,6 +61,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   f_method: usac_fast     # F per reference: usac_fast, ransac (OpenCV classic: ~15 ms per frame faster, worse ATE on `moved`) or magsac
   backfill: true          # a new mover's mask is carried back through earlier frames (long-term case)
   backfill_map: false     # ... not through frames whose static-map render reproduces it (the rounds: refine.remask_trust_map)
+  map_veto: false         # no evidence or track where the map's render reproduces the frame (the rounds: refine.remask_veto_from)
   max_backfill: 120
 keyframes:
   flow_px: 10.0           # new keyframe when the median flow from the last one exceeds this
@@ -124,6 +125,9 @@ refine:
   remask_trust_map: true  # the rounds take the refined map for the static scene: masks.map_photo (colour
                           # evidence against its render too) and masks.backfill_map (teddy_walker_dev
                           # round-3 replay: IoU 0.64 -> 0.73; tum_fr3_teddy: 6.2 % -> 1.8 % masked)
+  remask_veto_from: 2     # ... and from this round on also masks.map_veto: no evidence or track where the
+                          # map's render reproduces the frame (uncovered background; 0: never; the first
+                          # round's map still holds mover remnants)
   final_iters: 1200       # ... in the last round (the final fit, after an opacity reset; its masks come before it)
   views: all              # the refinement fits every tracked frame off its mask (keyframes: keyframes only)
   opacity_reset: 0.01     # the first and the final refinement (if >= 300 iterations) start with every opacity clipped to this
