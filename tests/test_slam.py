@@ -336,7 +336,8 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor"),
                      ("refine.remask_trust_map=2", "refine.remask_trust_map"), ("masks.map_photo=maybe", "masks.map_photo"),
                      ("refine.remask_veto_from=-1", "refine.remask_veto_from"),
-                     ("refine.remask_veto_from=1.5", "refine.remask_veto_from"), ("masks.map_veto=2", "masks.map_veto"),
+                     ("refine.remask_veto_from=1.5", "refine.remask_veto_from"),
+                     ("refine.remask_veto_from=true", "refine.remask_veto_from"), ("masks.map_veto=2", "masks.map_veto"),
                      ("ba.coarse_span=-1", "ba.coarse_span"), ("ba.span=0", "ba.span")):
         assert main([str(one), "--out", str(out), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
