@@ -146,7 +146,7 @@ def validate_config(cfg: dict) -> None:
          and 0.0 <= cfg["mapping"]["carve"] < 1.0, "mapping.carve", "a fraction in [0, 1) (0: off)")
     need(cfg["refine"]["iters"] >= 0, "refine.iters", "iterations >= 0")
     need(isinstance(cfg["refine"]["remask_trust_map"], bool), "refine.remask_trust_map", "true or false")
-    need(type(cfg["refine"]["remask_veto_from"]) is int and 0 <= cfg["refine"]["remask_veto_from"] <= 10,
+    need(isinstance(cfg["refine"]["remask_veto_from"], int) and 0 <= cfg["refine"]["remask_veto_from"] <= 10,
          "refine.remask_veto_from", "a round number in 0..10 (0: never)")
     need(isinstance(cfg["ba"]["span"], int) and 1 <= cfg["ba"]["span"] <= 16, "ba.span", "an integer in 1..16")
     need(isinstance(cfg["ba"]["coarse_span"], int) and 0 <= cfg["ba"]["coarse_span"] <= 16, "ba.coarse_span",

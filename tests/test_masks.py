@@ -263,10 +263,12 @@ def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4):
     return K, frames, poses, depths, gts
 
 
-def _run(K, frames, poses, depths, **cfg):
+def _run(K, frames, poses, depths, renders=None, **cfg):
+    """The masker over a scene, a keyframe every 4th frame; ``renders``: the static map's
+    colour at each frame (None: no map view)."""
     m = masks.MotionMasker(K, (W, H), masks.MaskConfig(**cfg))
     for t, (im, T, d) in enumerate(zip(frames, poses, depths)):
-        m(t, im, T, d)
+        m(t, im, T, d, None if renders is None else renders[t])
         if t % 4 == 0:
             m.add_keyframe(t, im, d, T)
     return m
@@ -302,14 +304,7 @@ def test_map_photo_fills_a_slow_coarse_mover_that_the_reference_frames_hide():
     K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=1.0, coarse=12)
     _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=1.0, appear=n)  # the map's render: no poster
     evidence_only = dict(segments="none", track=False, backfill=False, dilate_px=0)
-    got = {}
-    for mp in (False, True):
-        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(map_photo=mp, **evidence_only))
-        for t in range(n):
-            m(t, frames[t], poses[t], depths[t], walls[t])
-            if t % 4 == 0:
-                m.add_keyframe(t, frames[t], depths[t], poses[t])
-        got[mp] = m.masks
+    got = {mp: _run(K, frames, poses, depths, walls, map_photo=mp, **evidence_only).masks for mp in (False, True)}
     recall = {mp: np.mean([(got[mp][t] & gts[t]).sum() / gts[t].sum() for t in range(6, n)]) for mp in got}
     false_pos = np.mean([(got[True][t] & ~gts[t]).mean() for t in range(6, n)])
     assert recall[True] > recall[False] + 0.1, recall
@@ -325,14 +320,7 @@ def test_map_veto_clears_the_background_a_mover_uncovers():
     n = 16
     K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=2.0)
     _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=2.0, appear=n)  # the map: the bare wall
-    got = {}
-    for veto in (False, True):
-        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(map_photo=True, map_veto=veto))
-        for t in range(n):
-            m(t, frames[t], poses[t], depths[t], walls[t])
-            if t % 4 == 0:
-                m.add_keyframe(t, frames[t], depths[t], poses[t])
-        got[veto] = m.masks
+    got = {veto: _run(K, frames, poses, depths, walls, map_photo=True, map_veto=veto).masks for veto in (False, True)}
     false_pos = {v: np.mean([(got[v][t] & ~gts[t]).sum() / gts[t].sum() for t in range(6, n)]) for v in got}
     recall = np.mean([(got[True][t] & gts[t]).sum() / gts[t].sum() for t in range(6, n)])
     assert false_pos[False] > 0.1, false_pos  # the uncovered strip is flagged without the veto
@@ -387,15 +375,12 @@ def test_backfill_map_stops_where_the_static_map_holds_the_region():
     still = [frames[t] if t < 8 else walls[t] for t in range(n)]
 
     def before(renders):
-        m = masks.MotionMasker(K, (W, H), masks.MaskConfig(backfill_map=True))
-        for t in range(n):
-            m(t, frames[t], poses[t], depths[t], renders[t])
-            if t % 4 == 0:
-                m.add_keyframe(t, frames[t], depths[t], poses[t])
+        m = _run(K, frames, poses, depths, renders, backfill_map=True)
         return np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)])
 
     assert before(walls) > 0.35
     assert before(still) < 0.05
+
 
 def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
     """A poster that appears at frame 8 and slides at once: the backfill must not carry its mask
