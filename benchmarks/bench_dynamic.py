@@ -2,15 +2,19 @@
 whether the background behind the mover was filled in.
 
     python benchmarks/bench_dynamic.py [--case walker_dev|moved|walker|crowd|all] [--set key=value ...]
-                                       [--work DIR]
+                                       [--work DIR] [--seed S] [--static-preset]
 
 Cases:
   walker_dev  ../shared/data/teddy_walker_dev against ../shared/data/tum_fr3_teddy (monocular):
               mean mask IoU vs masks/, ATE of both, and PSNR of the final map rendered at the
               estimated poses against the CLEAN teddy frames inside the walker's GT mask
-  moved       the synthetic `moved` preset against `static`: share of the frames in which the
-              chair is visible (GT mask non-empty) where >= 50 % of its pixels are masked, ATE
+  moved       the synthetic `moved` preset against its static twin `static_moved` (the same room
+              and camera path without the chair): share of the frames in which the chair is
+              visible (GT mask non-empty) where >= 50 % of its pixels are masked, ATE of both;
+              with --static-preset also against the `static` preset, whose camera sweeps a wider
+              pan over 60 frames (a different trajectory: its ATE is no baseline for moved's)
   walker / crowd  synthetic presets: mask IoU, ATE
+--seed: the synthetic presets' seed (another room texture draw and camera path; default 0).
 Prints one table row per case; the run folders stay in --work for inspection (masks/,
 semantics/, log.txt with per-frame mask statistics).
 """
@@ -91,11 +95,11 @@ def moved_cover(run_dir: Path, seq_dir: Path) -> tuple[float, int]:
     return hits / max(vis, 1), vis
 
 
-def synthetic(preset: str, work: Path) -> Path:
-    d = work / f"data_{preset}"
+def synthetic(preset: str, work: Path, seed: int = 0) -> Path:
+    d = work / (f"data_{preset}" if seed == 0 else f"data_{preset}_s{seed}")
     if not d.exists():
-        subprocess.run([sys.executable, "-m", "rosejax.data.synthetic", str(d), "--preset", preset], check=True,
-                       cwd=ROOT)
+        subprocess.run([sys.executable, "-m", "rosejax.data.synthetic", str(d), "--preset", preset,
+                        "--seed", str(seed)], check=True, cwd=ROOT)
     return d
 
 
@@ -105,7 +109,12 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], help="config override for every run")
     ap.add_argument("--work", default="/tmp/rosejax-bench-dynamic")
     ap.add_argument("--tag", default="default", help="name of this configuration in the run folders")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic presets")
+    ap.add_argument("--static-preset", action="store_true",
+                    help="moved: also run the `static` preset (another camera path) and report its ratio")
     args = ap.parse_args()
+    if args.seed != 0:
+        args.tag = f"{args.tag}-s{args.seed}"
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cases = ["walker_dev", "moved", "walker", "crowd"] if args.case == "all" else [args.case]
@@ -124,17 +133,22 @@ def main() -> int:
                              psnr_in_mask_db=round(psnr, 2), mask_ms=m.get("mask_ms_median"),
                              s_per_frame=m.get("seconds_per_frame")))
         elif case == "moved":
-            dyn, clean = synthetic("moved", work), synthetic("static", work)
+            dyn, twin = synthetic("moved", work, args.seed), synthetic("static_moved", work, args.seed)
             m = run(dyn, work / tag, args.set)
-            ref = run(clean, work / f"static-{args.tag}", args.set)
+            ref = run(twin, work / f"static_moved-{args.tag}", args.set)
             cover, vis = moved_cover(work / tag, dyn)
-            rows.append(dict(case=case, masked_frames=round(cover, 3), visible_frames=vis,
-                             iou=m.get("mask_mean_iou"), ate_cm=m.get("ate_sim3_cm"),
-                             ate_static_cm=ref.get("ate_sim3_cm"),
-                             ate_ratio=m.get("ate_sim3_cm", np.nan) / ref.get("ate_sim3_cm", np.nan),
-                             mask_ms=m.get("mask_ms_median"), s_per_frame=m.get("seconds_per_frame")))
+            row = dict(case=case, masked_frames=round(cover, 3), visible_frames=vis,
+                       iou=m.get("mask_mean_iou"), ate_cm=m.get("ate_sim3_cm"),
+                       ate_static_cm=ref.get("ate_sim3_cm"),
+                       ate_ratio=m.get("ate_sim3_cm", np.nan) / ref.get("ate_sim3_cm", np.nan),
+                       mask_ms=m.get("mask_ms_median"), s_per_frame=m.get("seconds_per_frame"))
+            if args.static_preset:
+                other = run(synthetic("static", work, args.seed), work / f"static-{args.tag}", args.set)
+                row.update(ate_static_preset_cm=other.get("ate_sim3_cm"),
+                           ate_ratio_static_preset=m.get("ate_sim3_cm", np.nan) / other.get("ate_sim3_cm", np.nan))
+            rows.append(row)
         else:
-            dyn = synthetic(case, work)
+            dyn = synthetic(case, work, args.seed)
             m = run(dyn, work / tag, args.set)
             rows.append(dict(case=case, iou=m.get("mask_mean_iou"), precision=m.get("mask_mean_precision"),
                              recall=m.get("mask_mean_recall"), ate_cm=m.get("ate_sim3_cm"),

@@ -29,6 +29,8 @@ from rosejax.data._geometry import (NEAR, Box, Capsule, Cylinder, Primitive, Roo
 FPS: float = 30.0
 #: first timestamp (seconds); TUM-like (Unix-time scale) so that stems look like TUM's
 T0: float = 1_700_000_000.0
+#: camera_path's pan when the moved chair is in the scene (it must stay in view)
+CHAIR_PAN: float = 0.3
 ROOM_MIN = np.array([-2.5, -2.0, 0.0])
 ROOM_MAX = np.array([2.5, 2.0, 2.6])
 #: directional light (unit, pointing towards the light) and point lamp (world), shading weights
@@ -357,12 +359,16 @@ class Scene:
     and camera path of a seed are the same in every preset.
     """
 
-    def __init__(self, movers: list[str], T: int, width: int, height: int, seed: int):
+    def __init__(self, movers: list[str], T: int, width: int, height: int, seed: int,
+                 pan: float | None = None):
         self.T, self.W, self.H, self.seed = T, width, height, seed
         self.preset = "custom"
         self.K = intrinsics(width, height)
-        # the moved chair must stay in view: a smaller pan when it is in the scene
-        self.c2w = camera_path(seed, T, pan=0.3 if "chair" in movers else 1.0)
+        # the moved chair must stay in view: a smaller pan when it is in the scene (pan given:
+        # that one, e.g. a static twin on the chair's camera path)
+        if pan is None:
+            pan = CHAIR_PAN if "chair" in movers else 1.0
+        self.c2w = camera_path(seed, T, pan=pan)
         self.timestamps = np.round(T0 + np.arange(T) / FPS, 6)  # = the values the files hold
         atlas = tx.TextureAtlas()
         self.static_objects = [_room(atlas, seed)] + _furniture(atlas, seed)

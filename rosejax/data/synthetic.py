@@ -6,16 +6,18 @@ bin, crates), seen by a hand-held-like camera, is ray cast EXACTLY against its a
 (boxes, cylinders, spheres, elliptic capsules; numpy, no Gaussian rasterizer involved). Movers
 per preset:
 
-=========  =======================================================================================
-preset     movers (default frames, size)
-=========  =======================================================================================
-static     none (60, 320x240): for a given seed, frames and size, the clean background of walker
-walker     a person-sized walker (0.45 x 0.3 x 1.8 m, ~0.8 m/s) crossing behind the table (60)
-demo       the walker scene, 48 frames at 320x240 (the embedded demo and test data)
-moved      a chair, still, then picked up and carried ~0.78 m over ~1 s, then still (90): the
-           long-term case; its mask is 255 in EVERY frame where it is visible
-crowd      two walkers in opposite directions and a rolling ball (60)
-=========  =======================================================================================
+============  =======================================================================================
+preset        movers (default frames, size)
+============  =======================================================================================
+static        none (60, 320x240): for a given seed, frames and size, the clean background of walker
+static_moved  none (90): for a given seed, frames and size, moved's camera path without the chair
+              (moved's static twin: ``static`` sweeps a wider pan, so its ATE is no baseline for moved's)
+walker        a person-sized walker (0.45 x 0.3 x 1.8 m, ~0.8 m/s) crossing behind the table (60)
+demo          the walker scene, 48 frames at 320x240 (the embedded demo and test data)
+moved         a chair, still, then picked up and carried ~0.78 m over ~1 s, then still (90): the
+              long-term case; its mask is 255 in EVERY frame where it is visible
+crowd         two walkers in opposite directions and a rolling ball (60)
+============  =======================================================================================
 
 Command line::
 
@@ -67,7 +69,7 @@ from typing import Iterator
 import numpy as np
 
 from rosejax.data import _scene
-from rosejax.data._scene import FPS, Scene
+from rosejax.data._scene import CHAIR_PAN, FPS, Scene
 from rosejax.errors import InputError, cli_main
 
 #: depth PNG value per metre (TUM)
@@ -87,6 +89,7 @@ class Preset:
     frames: int
     size: tuple[int, int]  # (width, height)
     description: str
+    pan: float | None = None  # camera_path's pan; None: the movers' default (CHAIR_PAN with the chair)
 
 
 PRESETS: dict[str, Preset] = {
@@ -98,6 +101,9 @@ PRESETS: dict[str, Preset] = {
                      "behind the table"),
     "moved": Preset(("chair",), 90, (320, 240),
                     "a chair still, then picked up and carried ~0.78 m over ~1 s, then still"),
+    "static_moved": Preset((), 90, (320, 240),
+                           "no movers, on moved's camera path (its static twin: the room without the chair)",
+                           pan=CHAIR_PAN),
     "crowd": Preset(("walker_a", "walker_b", "ball"), 60, (320, 240),
                     "two walkers in opposite directions and a rolling ball"),
 }
@@ -206,7 +212,7 @@ def build_scene(preset: str, frames: int | None = None, size=None, seed: int = 0
     """The scene (geometry, textures, camera path, mover poses) of a preset, without rendering.
     ``Scene.render(i)``, ``Scene.cast_rays(i, origins, dirs)`` and friends work on it."""
     p, frames, (w, h), seed = _resolve(preset, frames, size, seed)
-    scene = Scene(list(p.movers), frames, w, h, seed)
+    scene = Scene(list(p.movers), frames, w, h, seed, pan=p.pan)
     scene.preset = preset
     return scene
 
