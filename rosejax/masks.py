@@ -86,6 +86,11 @@ BACKFILL_MAX_MEAN_DRIFT: float = 12.0
 #: ... or (masks.backfill_map) where the static map's render agrees with more than this fraction
 #: of the carried region: the map holds it, so it is static scene there
 BACKFILL_MAX_MAP_AGREEMENT: float = 0.5
+#: ... unless the map did not hold the carried region in this many frames before: a region that
+#: the map has not held for that long is a mover, and a map that holds it further back absorbed
+#: it where it stood still (the long-term case: a chair the online masks missed before its
+#: move); a pose error's disagreement is shorter
+BACKFILL_MOVER_FRAMES: int = 5
 #: a confirmed track stays permanent within this many pixels (at 320 wide) of fb-consistent flow
 TRACK_VALID_PX: float = 2.0
 #: a new mover region must be this many times min_region to be carried back
@@ -168,8 +173,10 @@ class MaskConfig:
     #: is not (the offline rounds'); the online map is not (more false alarms, see README)
     map_photo: bool = False
     #: the backfill also stops at frames whose static-map render reproduces the carried region
-    #: (a static object flagged after a pose error is not painted onto the frames before it);
-    #: like map_photo, for a map that holds the static scene (the rounds', not the online one)
+    #: (a static object flagged after a pose error is not painted onto the frames before it),
+    #: unless the map had not held it in BACKFILL_MOVER_FRAMES frames before (a mover, which the
+    #: map absorbed where it stood still); like map_photo, for a map that holds the static scene
+    #: (the rounds', not the online one)
     backfill_map: bool = False
     #: no evidence, and no track carried, where the static map's render reproduces the frame:
     #: background that a mover has just uncovered (the local references show the mover at its
@@ -883,6 +890,7 @@ class MotionMasker:
         changed = {}
         cur, f = region.astype(np.float32), t
         look = self.lab[t][region].mean(0) if t in self.lab else None
+        unheld = 0  # frames so far in which the map did not hold the carried region
         for _ in range(self.cfg.max_backfill):
             if f not in self.back_flows:
                 break
@@ -902,8 +910,10 @@ class MotionMasker:
                     break
                 if look is not None and np.linalg.norm(self.lab[f_prev][m].mean(0) - look) > BACKFILL_MAX_MEAN_DRIFT:
                     break
-            if f_prev in self.map_agree and self.map_agree[f_prev][m].mean() > BACKFILL_MAX_MAP_AGREEMENT:
-                break
+            if f_prev in self.map_agree and unheld < BACKFILL_MOVER_FRAMES:
+                if self.map_agree[f_prev][m].mean() > BACKFILL_MAX_MAP_AGREEMENT:
+                    break
+                unheld += 1
             old = self.masks[f_prev]
             if (m & ~old).sum() > 0.02 * m.sum():  # frames where the mover was masked already pass
                 self.masks[f_prev] = old | m

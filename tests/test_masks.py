@@ -365,21 +365,27 @@ def test_masker_backfills_a_long_term_mover():
 
 
 def test_backfill_map_stops_where_the_static_map_holds_the_region():
-    """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that holds the
-    still poster (its render is the frame itself before the move) says it was static scene then:
-    nothing is carried back into frames 2-7. A map of the bare wall does not hold it: the
-    backfill reaches back as without the check."""
+    """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that did not
+    hold the carried region only briefly (frames 11-15, as after a pose error) and holds it before
+    says it is static scene there: nothing is carried back into frames 2-7. A map of the bare
+    wall does not hold it: the backfill reaches back as without the check. And a map that holds
+    the still poster (its render is the frame itself before the move, as when the online masks
+    missed it) but not the poster sliding in frames 8-15 has absorbed a mover where it stood
+    still (the long-term case): the backfill reaches back too."""
     n = 16
     K, frames, poses, depths, gts = _scene(n, mover_start=8, speed_px=2.0)
     _, walls, _, _, _ = _scene(n, mover_start=8, speed_px=2.0, appear=n)
     still = [frames[t] if t < 8 else walls[t] for t in range(n)]
+    brief = [frames[t] if t < 11 else walls[t] for t in range(n)]
+    assert n - 11 <= masks.BACKFILL_MOVER_FRAMES
 
     def before(renders):
         m = _run(K, frames, poses, depths, renders, backfill_map=True)
         return np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)])
 
     assert before(walls) > 0.35
-    assert before(still) < 0.05
+    assert before(brief) < 0.05
+    assert before(still) > 0.35
 
 
 def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
