@@ -274,7 +274,6 @@ def test_static_preset_has_no_masks_and_is_the_clean_background(walker):
     assert same[~near].mean() > 0.999
 
 
-
 def test_static_moved_is_moved_without_the_chair(moved):
     seq = syn.generate("static_moved", frames=12, size=SMALL, seed=1)
     assert not seq.masks.any() and seq.meta["dynamic_objects"] == []
@@ -285,6 +284,7 @@ def test_static_moved_is_moved_without_the_chair(moved):
     near = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for m in moved.masks])
     assert np.all(seq.rgb == moved.rgb, axis=-1)[~near].mean() > 0.999
     assert syn.PRESETS["static_moved"].frames == syn.PRESETS["moved"].frames
+
 
 def test_crowd_has_three_movers():
     seq = syn.generate("crowd", frames=3, size=SMALL, seed=0)
