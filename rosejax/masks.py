@@ -27,7 +27,10 @@ For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus m
   evidence (:func:`segment_vote`; measured worse than none: superpixels straddle borders);
 * mover tracks: the previous mask's strength is carried along the flow t -> t-1 and fades by
   ``track_decay`` per frame without evidence, except where the track has had evidence in
-  ``permanent_after`` frames: a confirmed mover stays masked (a chair put down is movable).
+  ``permanent_after`` frames: a confirmed mover stays masked (a chair put down is movable),
+  also where a static map's render agrees with it once it has stopped, if the map disagreed
+  with it in 5 frames of its evidence and it still looks as it did then (:func:`at_rest`: the
+  map absorbed the mover where it came to rest).
 
 The long-term case (an object that stood still, then moved): when a mover is confirmed, its
 mask component is carried BACK through the stored frame-to-frame flows (:meth:`backfill`), so
@@ -91,6 +94,16 @@ BACKFILL_MAX_MAP_AGREEMENT: float = 0.5
 #: it where it stood still (the long-term case: a chair the online masks missed before its
 #: move); a pose error's disagreement is shorter
 BACKFILL_MOVER_FRAMES: int = 5
+#: a confirmed track pixel that the map has disagreed with in BACKFILL_MOVER_FRAMES frames of
+#: evidence stays permanent where the map agrees with it later, while its track component's
+#: (REST_BLUR-smoothed) Lab colour stays within this median distance of its colour at its last
+#: evidence: a mover come to rest that the map absorbed (the chair put down); a mover that
+#: walked on leaves its track on background, which looks different
+REST_MAX_LAB_DISTANCE: float = 15.0
+#: ... box filter (px) of the Lab images it compares
+REST_BLUR: int = 9
+#: ... in a track component where at most this fraction has fresh evidence (it stopped)
+REST_MAX_FRESH: float = 0.1
 #: a confirmed track stays permanent within this many pixels (at 320 wide) of fb-consistent flow
 TRACK_VALID_PX: float = 2.0
 #: a new mover region must be this many times min_region to be carried back
@@ -204,6 +217,13 @@ class MaskConfig:
     backfill: bool = True
     #: ... at most this many frames
     max_backfill: int = 120
+    #: a confirmed mover that stops stays masked where the static map's render agrees with it, if
+    #: the map disagreed with it while it moved (:func:`at_rest`: the map absorbed the chair where
+    #: it was put down); for a map that holds the static scene (the rounds: refine.remask_trust_map)
+    rest: bool = False
+    #: ... carrying back the new mover's whole object (segments: 'graphcut'), not its evidence
+    #: component, and nothing where the graph cut dropped it (the rounds: refine.remask_trust_map)
+    backfill_extent: bool = False
 
 
 def validate_mask_config(cfg: MaskConfig) -> None:
@@ -524,6 +544,25 @@ def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next
     return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
 
 
+def at_rest(track: np.ndarray, fresh: np.ndarray, mover: np.ndarray, change: np.ndarray) -> np.ndarray:
+    """The 8-connected components of ``track`` that stopped: at most REST_MAX_FRESH of their
+    pixels carry fresh evidence (a walking person's track is mostly fresh), and their ``mover``
+    pixels look as they did at their last evidence (median ``change``, the Lab distance, at most
+    REST_MAX_LAB_DISTANCE: where a mover walked on, its track lies on background). Per component:
+    a textured mover's per-pixel colour changes under the flow's sub-pixel errors."""
+    if not (track & mover).any():
+        return np.zeros_like(track)
+    n, lab = cv2.connectedComponents(track.astype(np.uint8), connectivity=8)
+    area = np.bincount(lab.ravel(), minlength=n)
+    hot = np.bincount(lab[fresh], minlength=n)
+    keep = hot <= REST_MAX_FRESH * area
+    keep[0] = False
+    for i in np.flatnonzero(keep):
+        sel = (lab == i) & mover
+        keep[i] = sel.any() and float(np.median(change[sel])) <= REST_MAX_LAB_DISTANCE
+    return keep[lab] & mover
+
+
 def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """The 8-connected components of ``mask`` that contain at least one ``seeds`` pixel."""
     if not (mask & seeds).any():
@@ -611,8 +650,9 @@ def superpixels(rgb: np.ndarray, n_segments: int) -> tuple[np.ndarray, int]:
 
 def carry(mask: np.ndarray, flow_to_prev: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     """A mask of the previous frame carried into the current one: pixel p takes the previous
-    mask at p + flow(p) (flow from the current to the previous frame), as a float in [0, 1]."""
-    h, w = mask.shape
+    mask at p + flow(p) (flow from the current to the previous frame), as a float in [0, 1]
+    (bilinear). Any (H, W, ...) float image carries too."""
+    h, w = mask.shape[:2]
     grid = flowmod.pixel_grid(h, w) + flow_to_prev
     out = cv2.remap(mask.astype(np.float32), grid[..., 0], grid[..., 1], interpolation=cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
@@ -655,6 +695,9 @@ class MotionMasker:
         self.recent: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, rgb, w2c) of the local window
         self.prev_strength: np.ndarray | None = None
         self.prev_count: np.ndarray | None = None
+        #: masks.rest: per track pixel, evidence frames in which the map disagreed, and its Lab at its last evidence
+        self.prev_moved: np.ndarray | None = None
+        self.prev_look: np.ndarray | None = None
         self.prev_frame: int | None = None
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
         self.back_flows: dict[int, tuple[int, np.ndarray]] = {}
@@ -801,6 +844,14 @@ class MotionMasker:
         # mover track: the previous track strength carried along the flow to the previous frame
         carried = np.zeros((self.h, self.w), np.float32)
         count = np.zeros((self.h, self.w), np.float32)
+        # masks.rest's state (the rounds' only): per track pixel, evidence frames in which the map
+        # disagreed, and its smoothed Lab at its last evidence
+        lab_img = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB) if cfg.backfill or cfg.rest else None
+        moved = look = lab_s = None
+        if cfg.rest:
+            moved = np.zeros((self.h, self.w), np.float32)
+            lab_s = look = cv2.blur(lab_img.astype(np.float32), (REST_BLUR, REST_BLUR))
+        rest = np.zeros((self.h, self.w), bool)
         prev_idx = next((i for i, nm in enumerate(names) if nm.startswith("local")), None)
         if prev_idx is not None:
             f_prev = window[-1][0]
@@ -812,15 +863,42 @@ class MotionMasker:
                     self.lab.pop(old, None)
                     self.map_agree.pop(old, None)
         if cfg.backfill:
-            self.lab[t] = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
+            self.lab[t] = lab_img
             if cfg.backfill_map and agree is not None:
                 self.map_agree[t] = agree
+        n_seg = 0
+        if cfg.segments == "superpixel":
+            labels, n_seg = superpixels(rgb, cfg.n_segments)
+            lab, rj, tj = jnp.asarray(labels), jnp.asarray(raw, jnp.float32), jnp.asarray(tex, jnp.float32)
+            fresh = raw | np.asarray(segment_vote(lab, rj, tj, jnp.zeros((self.h, self.w), jnp.float32), n_seg,
+                                                  cfg.seg_fraction, 2.0))
+        else:
+            fresh = raw
         if cfg.track and prev_idx is not None and self.prev_strength is not None and self.prev_frame == f_prev:
             carried = carry(self.prev_strength, fl.flow)
             count = carry(self.prev_count, fl.flow)
+            if cfg.rest:
+                moved = carry(self.prev_moved, fl.flow)
+                # (as the count below: the mover's pixels carried as a mask, or they erode)
+                was = carry(self.prev_moved >= BACKFILL_MOVER_FRAMES - 0.5, fl.flow) >= 0.5
+                moved = np.where(was, np.maximum(moved, BACKFILL_MOVER_FRAMES), moved)
+                look = carry(self.prev_look, fl.flow)
             # a confirmed mover (evidence in permanent_after frames) does not fade: a chair put
             # down is still movable
-            permanent = (count >= cfg.permanent_after - 0.5) if cfg.permanent_after > 0 else count < 0
+            # (the confirmed region is carried as a mask, not through the interpolated counts,
+            # whose border falls below the threshold at every sub-pixel shift: a track confirmed
+            # a few frames ago eroded away within 10 frames once its evidence stopped)
+            # With masks.rest only (the rounds'): end to end on teddy_walker_dev, online too, the
+            # final IoU fell 0.723 -> 0.650
+            th = cfg.permanent_after - 0.5
+            keep_rest = cfg.rest and agree is not None
+            if cfg.permanent_after <= 0:
+                permanent = count < 0
+            elif not keep_rest:
+                permanent = count >= th
+            else:
+                permanent = carry(self.prev_count >= th, fl.flow) >= 0.5
+                count = np.where(permanent, np.maximum(count, cfg.permanent_after), count)
             # ... near flow that is forward-backward consistent: on the background a mover has just
             # uncovered it is not, and a permanent track carried there would stay behind on static
             # pixels (M3DGR: boxes and floor behind the walking person). Measured, masked share on
@@ -830,20 +908,19 @@ class MotionMasker:
             permanent &= cv2.dilate(fl.valid.astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8)) > 0
             if agree is not None:
                 # ... unless the static map agrees with what is seen there (a false alarm that
-                # got confirmed must not stay forever)
-                permanent &= ~agree
+                # got confirmed must not stay forever), except (masks.rest) on a mover come to
+                # rest that the map absorbed: it disagreed with the map while it moved, and still
+                # looks as it did then
+                if keep_rest:
+                    rest = (moved >= BACKFILL_MOVER_FRAMES - 0.5) & permanent
+                    rest &= at_rest(carried >= cfg.track_fraction, fresh, rest, np.linalg.norm(lab_s - look, axis=-1))
+                permanent &= ~agree | rest
+            if keep_rest:  # a permanent pixel is renewed (repeated bilinear carries blur a resting track away)
+                carried = np.where(permanent & (carried >= cfg.track_fraction), 1.0, carried)
             carried = np.where(permanent, carried, carried * cfg.track_decay)
             if cfg.map_veto and agree is not None:
-                carried = np.where(agree, 0.0, carried)  # ... nor is the track carried onto it
+                carried = np.where(agree & ~rest, 0.0, carried)  # ... nor is the track carried onto it
 
-        n_seg = 0
-        if cfg.segments == "superpixel":
-            labels, n_seg = superpixels(rgb, cfg.n_segments)
-            lab, rj, tj = jnp.asarray(labels), jnp.asarray(raw, jnp.float32), jnp.asarray(tex, jnp.float32)
-            fresh = raw | np.asarray(segment_vote(lab, rj, tj, jnp.zeros((self.h, self.w), jnp.float32), n_seg,
-                                                  cfg.seg_fraction, 2.0))
-        else:
-            fresh = raw
         # the track adds pixels, not segments: a false positive must not grow from frame to frame
         mask = fresh | (carried >= cfg.track_fraction)
         mask = drop_small(mask, self.min_pixels)
@@ -851,6 +928,10 @@ class MotionMasker:
         strength = np.where(fresh & mask, 1.0, np.where(mask, carried, 0.0)).astype(np.float32)
         count_before = count
         count = np.where(mask, np.minimum(count + fresh, 1e3), 0.0).astype(np.float32)
+        if cfg.rest:
+            differs = fresh if agree is None else fresh & ~agree
+            moved = np.where(mask, np.minimum(moved + differs, 1e3), 0.0).astype(np.float32)
+            look = np.where((fresh & mask)[..., None], lab_s, look).astype(np.float32)
         r = int(round(cfg.dilate_px * self.px))
         if r > 0 and mask.any():
             mask = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)) > 0
@@ -861,7 +942,11 @@ class MotionMasker:
             # the static teddy: a grown false alarm carried back through 30 frames took the teddy)
             mask = drop_small(object_extent(rgb, mask, cfg.seg_band_px, cfg.seg_scale, cfg.seg_iters),
                               self.min_pixels)
+            # the cut drops components its colour models cannot tell from their surroundings
+            # (flow false alarms); a mover come to rest that the map absorbed stays (the chair)
+            mask |= evidence_mask & rest
         self.prev_strength, self.prev_count, self.prev_frame = strength, count, t
+        self.prev_moved, self.prev_look = moved, look
         changed: dict[int, np.ndarray] = {}
         if cfg.backfill:
             # a mover just confirmed (evidence in permanent_after frames, or a large region seen for
@@ -874,6 +959,12 @@ class MotionMasker:
                        & ~components_touching(evidence_mask, count_before >= th))
             else:
                 new = new_regions(fresh & evidence_mask, carried >= 0.5, BACKFILL_MIN_REGIONS * self.min_pixels)
+            if new.any() and cfg.backfill_extent and cfg.segments == "graphcut":
+                # the whole object the graph cut found, not the patchy evidence: the first detection
+                # of a chair lifted off the floor is its leading part. Where the cut dropped the
+                # component (its colours match the surroundings: most flow false alarms) nothing
+                # is carried back
+                new = components_touching(mask, new)
             if new.any():
                 changed = self.backfill(t, new)
         self.recent = (self.recent + [(t, rgb, np.asarray(w2c_t, np.float64))])[-max(cfg.window, 1):]

@@ -946,7 +946,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
     timings["remask"] = 0.0
     trust_map = bool(cfg["refine"]["remask_trust_map"])
     mcfg_rounds = dataclasses.replace(mcfg, rigid_factor=float(cfg["refine"]["remask_rigid_factor"]),
-                                      map_photo=trust_map, backfill_map=trust_map)
+                                      map_photo=trust_map, backfill_map=trust_map, backfill_extent=trust_map,
+                                      rest=trust_map)
     veto_from = int(cfg["refine"]["remask_veto_from"])
     for r in range(rounds):
         t0 = time.perf_counter()

@@ -232,11 +232,12 @@ def _shift(img, dx, dy):
                           borderMode=cv2.BORDER_REFLECT)
 
 
-def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4):
+def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4, mover_stop=None):
     """A textured fronto-parallel wall at depth 2 seen by a camera translating along x, and a
     textured square on the wall (a poster) that stays still until ``mover_start``, then slides
-    DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines). Before frame
-    ``appear`` there is no poster (bare wall); ``coarse``: the poster's texture grain in px.
+    DOWN the wall by ``speed_px`` per frame (perpendicular to the epipolar lines), until frame
+    ``mover_stop`` (None: to the end). Before frame ``appear`` there is no poster (bare wall);
+    ``coarse``: the poster's texture grain in px.
     Returns K, frames, w2c poses, depths (the wall), GT masks."""
     K = _K(W, H, FOCAL)
     wall = _texture(H, W, 1)
@@ -245,7 +246,7 @@ def _scene(n, mover_start, speed_px, size=44, appear=0, coarse=4):
     for t in range(n):
         tx = 0.004 * t  # metres: 0.3 px per frame of parallax at depth 2
         shift = FOCAL * tx / DEPTH  # the wall moves left by this many px
-        dy = speed_px * max(0, t - mover_start)
+        dy = speed_px * max(0, min(t, n if mover_stop is None else mover_stop) - mover_start)
         canvas = wall.copy()
         if t >= appear:
             canvas[30:30 + size, 50:50 + size] = patch
@@ -364,6 +365,29 @@ def test_masker_backfills_a_long_term_mover():
     assert np.mean([(m0.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)]) < 0.2
 
 
+def test_backfill_extent_carries_the_graph_cut_object_back(monkeypatch):
+    """masks.backfill_extent: the region carried back when the poster is confirmed is the graph
+    cut's object, which fills the patchy evidence component (closer to the poster: IoU and recall
+    up), instead of that component."""
+    K, frames, poses, depths, gts = _scene(16, mover_start=8, speed_px=2.0)
+    orig = masks.MotionMasker.backfill
+    carried = {}
+
+    def record(self, t, region):
+        carried.setdefault(self.cfg.backfill_extent, []).append((t, region.copy()))
+        return orig(self, t, region)
+
+    monkeypatch.setattr(masks.MotionMasker, "backfill", record)
+    for ext in (False, True):
+        _run(K, frames, poses, depths, backfill_extent=ext)
+    (t0, plain), = carried[False]
+    (t1, whole), = carried[True]
+    assert t0 == t1
+    recall = lambda r: (r & gts[t0]).sum() / gts[t0].sum()  # noqa: E731
+    assert _iou(whole, gts[t0]) > _iou(plain, gts[t0]) + 0.02
+    assert recall(whole) > recall(plain) + 0.03
+
+
 def test_backfill_map_stops_where_the_static_map_holds_the_region():
     """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that did not
     hold the carried region only briefly (frames 11-15, as after a pose error) and holds it before
@@ -386,6 +410,26 @@ def test_backfill_map_stops_where_the_static_map_holds_the_region():
     assert before(walls) > 0.35
     assert before(brief) < 0.05
     assert before(still) > 0.35
+
+
+def test_a_mover_come_to_rest_stays_masked_where_the_map_absorbed_it():
+    """The poster slides for 12 frames, then hangs still for 10 (the chair put down). A map that
+    showed the bare wall while it slid and absorbed it once it stopped (its render is the frame
+    from frame 12 on) agrees with the resting poster: its confirmed track (the ~40 % of the poster
+    with evidence in 5 frames), which the map disagreed with while it moved, stays masked to the
+    end (a mover at rest is movable). A map that agreed with the frames all along (a confirmed
+    flow false alarm on static scene) lets the track go."""
+    n, stop = 22, 12
+    K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=2.0, mover_stop=stop)
+    _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=2.0, mover_stop=stop, appear=n)
+    absorbed = [walls[t] if t < stop else frames[t] for t in range(n)]
+
+    def cover_at_rest(renders):
+        m = _run(K, frames, poses, depths, renders, map_photo=True, map_veto=True, rest=True)
+        return np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(stop + 3, n)])
+
+    assert cover_at_rest(absorbed) > 0.3
+    assert cover_at_rest(frames) < 0.05
 
 
 def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
