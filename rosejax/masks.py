@@ -34,7 +34,8 @@ For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus m
 
 The long-term case (an object that stood still, then moved): when a mover is confirmed, its
 mask component is carried BACK through the stored frame-to-frame flows (:meth:`backfill`), so
-the frames before the move mask it too; the host then removes the Gaussians that keyframes
+the frames before the move mask it too (with ``backfill_extent``, the graph cut's object, again
+from the next frames while the cut's object grows fast: it may hold only part of it at first); the host then removes the Gaussians that keyframes
 among them had seeded on it (:func:`anchored_in_mask`).
 
 Pure JAX (jitted) kernels: :func:`sampson_evidence`, :func:`rigid_tests`,
@@ -94,6 +95,13 @@ BACKFILL_MAX_MAP_AGREEMENT: float = 0.5
 #: it where it stood still (the long-term case: a chair the online masks missed before its
 #: move); a pose error's disagreement is shorter
 BACKFILL_MOVER_FRAMES: int = 5
+#: masks.backfill_extent: a frame after a mover's confirmation its graph-cut object is carried
+#: back again if it grew by more than this factor (or the cut had dropped it), and so on while it
+#: keeps growing that fast: the cut holds a part of a just-lifted camouflaged object, or nothing
+#: (moved seed 1: nothing at confirmation, 57 % of the chair a frame later, 91 % two frames later)
+BACKFILL_REGROW: float = 1.3
+#: ... within this many frames of the confirmation (or of the last regrowth)
+BACKFILL_REGROW_FRAMES: int = 2
 #: a confirmed track pixel that the map has disagreed with in BACKFILL_MOVER_FRAMES frames of
 #: evidence stays permanent where the map agrees with it later, while its track component's
 #: (REST_BLUR-smoothed) Lab colour stays within this median distance of its colour at its last
@@ -222,7 +230,8 @@ class MaskConfig:
     #: it was put down); for a map that holds the static scene (the rounds: refine.remask_trust_map)
     rest: bool = False
     #: ... carrying back the new mover's whole object (segments: 'graphcut'), not its evidence
-    #: component, and nothing where the graph cut dropped it (the rounds: refine.remask_trust_map)
+    #: component, and nothing where the graph cut dropped it unless the cut finds it a frame later
+    #: (again while it grows BACKFILL_REGROW-fold per frame; the rounds: refine.remask_trust_map)
     backfill_extent: bool = False
 
 
@@ -699,6 +708,9 @@ class MotionMasker:
         self.prev_moved: np.ndarray | None = None
         self.prev_look: np.ndarray | None = None
         self.prev_frame: int | None = None
+        #: masks.backfill_extent: (frames left, region, area carried back) of the movers just confirmed
+        self.regrow: tuple[int, np.ndarray, int] | None = None
+        self.prev_frame_regrow: int | None = None
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
         self.back_flows: dict[int, tuple[int, np.ndarray]] = {}
         self.masks: dict[int, np.ndarray] = {}
@@ -959,14 +971,33 @@ class MotionMasker:
                        & ~components_touching(evidence_mask, count_before >= th))
             else:
                 new = new_regions(fresh & evidence_mask, carried >= 0.5, BACKFILL_MIN_REGIONS * self.min_pixels)
-            if new.any() and cfg.backfill_extent and cfg.segments == "graphcut":
+            regrow = None
+            if cfg.backfill_extent and cfg.segments == "graphcut":
                 # the whole object the graph cut found, not the patchy evidence: the first detection
                 # of a chair lifted off the floor is its leading part. Where the cut dropped the
                 # component (its colours match the surroundings: most flow false alarms) nothing
-                # is carried back
-                new = components_touching(mask, new)
+                # is carried back, unless it appears a frame later; while it grows BACKFILL_REGROW-fold
+                # from frame to frame it is carried back again (an entering walker's backfill still
+                # stops at the frames it was not there in: the Lab checks in backfill())
+                if self.regrow is not None and prev_idx is not None and self.prev_frame_regrow == f_prev:
+                    left, region, area = self.regrow
+                    region = carry(region.astype(np.float32), fl.flow) >= 0.5
+                    grown = components_touching(mask, region)
+                    if grown.sum() > BACKFILL_REGROW * area:
+                        changed = self.backfill(t, grown)
+                        regrow = (BACKFILL_REGROW_FRAMES, grown | region, int(grown.sum()))
+                    elif left > 1:
+                        regrow = (left - 1, region, area)
+                if new.any():
+                    obj = components_touching(mask, new)
+                    if regrow is None:
+                        regrow = (BACKFILL_REGROW_FRAMES, obj | new, int(obj.sum()))
+                    else:  # a regrown object and a new one: the two must grow
+                        regrow = (BACKFILL_REGROW_FRAMES, regrow[1] | obj | new, int((regrow[1] | obj).sum()))
+                    new = obj
+            self.regrow, self.prev_frame_regrow = regrow, t
             if new.any():
-                changed = self.backfill(t, new)
+                changed.update(self.backfill(t, new))
         self.recent = (self.recent + [(t, rgb, np.asarray(w2c_t, np.float64))])[-max(cfg.window, 1):]
         self.masks[t] = mask
         stats = {"dynamic": float(mask.mean()), "global": float(m_global.mean()), "evidence": float(raw.mean()),

@@ -388,6 +388,54 @@ def test_backfill_extent_carries_the_graph_cut_object_back(monkeypatch):
     assert recall(whole) > recall(plain) + 0.03
 
 
+def test_backfill_extent_carries_back_an_object_the_cut_finds_a_frame_later(monkeypatch):
+    """masks.backfill_extent: where the graph cut drops the mover at its confirmation (a
+    camouflaged chair just lifted), nothing is carried back then; when the cut finds the object
+    within BACKFILL_REGROW_FRAMES frames (more than BACKFILL_REGROW times what it held), it is
+    carried back from there, and the poster is masked in the frames before its move. Found later,
+    it is not (a flow false alarm the cut dropped is not brought back by an object found later)."""
+    K, frames, poses, depths, gts = _scene(16, mover_start=8, speed_px=2.0)
+    at = {id(im): t for t, im in enumerate(frames)}
+    found_from = [len(frames)]  # the cut drops the poster before this frame, holds all of it from it
+
+    def extent(rgb, seeds, *args):
+        t = at[id(rgb)]
+        return np.zeros_like(seeds) if t < found_from[0] else (seeds | gts[t] if seeds.any() else seeds)
+
+    monkeypatch.setattr(masks, "object_extent", extent)
+    orig_call, orig_backfill = masks.MotionMasker.__call__, masks.MotionMasker.backfill
+    confirmed, calls = [], []
+
+    def call(self, t, *args):
+        was = self.regrow
+        out = orig_call(self, t, *args)
+        if was is None and self.regrow is not None:  # a mover confirmed
+            confirmed.append(t)
+        return out
+
+    def backfill(self, t, region):
+        calls.append(t)
+        return orig_backfill(self, t, region)
+
+    monkeypatch.setattr(masks.MotionMasker, "__call__", call)
+    monkeypatch.setattr(masks.MotionMasker, "backfill", backfill)
+    _run(K, frames, poses, depths, backfill_extent=True)  # the cut never holds the poster
+    assert calls == [] and confirmed and 8 <= confirmed[0] < 14
+
+    def before(found):  # the same run up to the confirmation; the cut finds the poster from `found` on
+        found_from[0] = found
+        calls.clear()
+        m = _run(K, frames, poses, depths, backfill_extent=True)
+        return calls[:], np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(2, 8)])
+
+    for later in range(1, masks.BACKFILL_REGROW_FRAMES + 1):
+        calls_next, cover_next = before(confirmed[0] + later)
+        assert calls_next[:1] == [confirmed[0] + later] and cover_next > 0.5
+    # found later than that, it is no regrowth of the confirmed mover: nothing is carried back
+    calls_late, cover_late = before(confirmed[0] + masks.BACKFILL_REGROW_FRAMES + 1)
+    assert calls_late == [] and cover_late < 0.05
+
+
 def test_backfill_map_stops_where_the_static_map_holds_the_region():
     """masks.backfill_map: the poster hangs still for 8 frames, then slides. A map that did not
     hold the carried region only briefly (frames 11-15, as after a pose error) and holds it before
