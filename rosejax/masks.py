@@ -34,9 +34,10 @@ For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus m
 
 The long-term case (an object that stood still, then moved): when a mover is confirmed, its
 mask component is carried BACK through the stored frame-to-frame flows (:meth:`backfill`), so
-the frames before the move mask it too (with ``backfill_extent``, the graph cut's object, again
-from the next frames while the cut's object grows fast: it may hold only part of it at first); the host then removes the Gaussians that keyframes
-among them had seeded on it (:func:`anchored_in_mask`).
+the frames before the move mask it too (with ``backfill_extent`` the graph cut's object, carried
+back again from the next frames while the cut's object grows fast: at first it may hold only a
+part of it); the host then removes the Gaussians that keyframes among them had seeded on it
+(:func:`anchored_in_mask`).
 
 Pure JAX (jitted) kernels: :func:`sampson_evidence`, :func:`rigid_tests`,
 :func:`long_term_scores`, :func:`segment_vote`, :func:`anchored_in_mask`; slow references
@@ -95,10 +96,11 @@ BACKFILL_MAX_MAP_AGREEMENT: float = 0.5
 #: it where it stood still (the long-term case: a chair the online masks missed before its
 #: move); a pose error's disagreement is shorter
 BACKFILL_MOVER_FRAMES: int = 5
-#: masks.backfill_extent: a frame after a mover's confirmation its graph-cut object is carried
-#: back again if it grew by more than this factor (or the cut had dropped it), and so on while it
-#: keeps growing that fast: the cut holds a part of a just-lifted camouflaged object, or nothing
-#: (moved seed 1: nothing at confirmation, 57 % of the chair a frame later, 91 % two frames later)
+#: masks.backfill_extent: within BACKFILL_REGROW_FRAMES frames of a mover's confirmation its
+#: graph-cut object is carried back again once it has grown by more than this factor over what was
+#: carried back (or the cut had dropped it), and again within as many frames of that regrowth:
+#: the cut holds a part of a just-lifted camouflaged object, or nothing (moved seed 1: nothing at
+#: confirmation, 57 % of the chair a frame later, 91 % two frames later)
 BACKFILL_REGROW: float = 1.3
 #: ... within this many frames of the confirmation (or of the last regrowth)
 BACKFILL_REGROW_FRAMES: int = 2
@@ -230,8 +232,8 @@ class MaskConfig:
     #: it was put down); for a map that holds the static scene (the rounds: refine.remask_trust_map)
     rest: bool = False
     #: ... carrying back the new mover's whole object (segments: 'graphcut'), not its evidence
-    #: component, and nothing where the graph cut dropped it unless the cut finds it a frame later
-    #: (again while it grows BACKFILL_REGROW-fold per frame; the rounds: refine.remask_trust_map)
+    #: component, and nothing where the graph cut dropped it unless the cut finds it within
+    #: BACKFILL_REGROW_FRAMES frames (again while it keeps growing; the rounds: refine.remask_trust_map)
     backfill_extent: bool = False
 
 
@@ -976,9 +978,9 @@ class MotionMasker:
                 # the whole object the graph cut found, not the patchy evidence: the first detection
                 # of a chair lifted off the floor is its leading part. Where the cut dropped the
                 # component (its colours match the surroundings: most flow false alarms) nothing
-                # is carried back, unless it appears a frame later; while it grows BACKFILL_REGROW-fold
-                # from frame to frame it is carried back again (an entering walker's backfill still
-                # stops at the frames it was not there in: the Lab checks in backfill())
+                # is carried back, unless it appears within BACKFILL_REGROW_FRAMES frames; while it
+                # keeps growing BACKFILL_REGROW-fold it is carried back again (an entering walker's
+                # backfill still stops at the frames it was not there in: the Lab checks in backfill())
                 if self.regrow is not None and prev_idx is not None and self.prev_frame_regrow == f_prev:
                     left, region, area = self.regrow
                     region = carry(region.astype(np.float32), fl.flow) >= 0.5
