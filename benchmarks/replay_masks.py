@@ -32,8 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-#: the `moved` criterion: a frame counts as masked when this share of its GT mask is
-MOVED_COVER: float = 0.5
+from bench_dynamic import MOVED_COVER  # noqa: E402  (the `moved` criterion)
 
 
 def _value(old, text: str):
@@ -48,20 +47,29 @@ def record(seq_dir: str, rec: str, out: str | None, sets: list[str]) -> int:
     import rosejax.pipeline as pipeline
     from rosejax.run import main as run_main
 
-    original = pipeline.remask_with_map
+    original, map_views = pipeline.remask_with_map, pipeline._map_views
 
     def recording(frames, rgb_of, c2w, keyframes, pool, camera, mcfg):
         views = []
-        for t, w2c, d, c in pipeline._map_views(frames, c2w, pool, pipeline.mask_camera(camera, mcfg)):
-            rgb = rgb_of(t)
-            if rgb is not None:
-                views.append((t, rgb, w2c, np.asarray(d, np.float32), c))
+
+        def teed(*args):  # the round's own map renders, kept as the masker takes them
+            for t, w2c, d, c in map_views(*args):
+                rgb = rgb_of(t)
+                if rgb is not None:
+                    views.append((t, rgb, w2c, np.asarray(d, np.float32), c))
+                yield t, w2c, d, c
+
+        pipeline._map_views = teed
+        try:
+            out = original(frames, rgb_of, c2w, keyframes, pool, camera, mcfg)
+        finally:
+            pipeline._map_views = map_views
         tmp = Path(rec).with_suffix(".tmp")
         with open(tmp, "wb") as f:  # each round overwrites: the last one stays
             pickle.dump(dict(K=np.asarray(camera.K, np.float64), size=(camera.width, camera.height), mcfg=mcfg,
                              keyframes=[int(k) for k in keyframes], views=views), f)
         tmp.replace(rec)
-        return original(frames, rgb_of, c2w, keyframes, pool, camera, mcfg)
+        return out
 
     pipeline.remask_with_map = recording
     argv = [seq_dir, "--quiet"] + (["--out", out] if out else [])

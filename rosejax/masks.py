@@ -712,7 +712,6 @@ class MotionMasker:
         self.prev_frame: int | None = None
         #: masks.backfill_extent: (frames left, region, area carried back) of the movers just confirmed
         self.regrow: tuple[int, np.ndarray, int] | None = None
-        self.prev_frame_regrow: int | None = None
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
         self.back_flows: dict[int, tuple[int, np.ndarray]] = {}
         self.masks: dict[int, np.ndarray] = {}
@@ -867,9 +866,11 @@ class MotionMasker:
             lab_s = look = cv2.blur(lab_img.astype(np.float32), (REST_BLUR, REST_BLUR))
         rest = np.zeros((self.h, self.w), bool)
         prev_idx = next((i for i, nm in enumerate(names) if nm.startswith("local")), None)
+        follows = False  # the previous call was on the previous window frame: its state carries along fl
         if prev_idx is not None:
             f_prev = window[-1][0]
             fl = flows[prev_idx]
+            follows = self.prev_frame == f_prev
             if cfg.backfill:  # the flow t-1 -> t on t-1's pixels carries a mask of t back to t-1
                 self.back_flows[t] = (f_prev, fl.flow_bw.astype(np.float16))
                 for old in [f for f in self.back_flows if f < t - cfg.max_backfill]:
@@ -888,7 +889,7 @@ class MotionMasker:
                                                   cfg.seg_fraction, 2.0))
         else:
             fresh = raw
-        if cfg.track and prev_idx is not None and self.prev_strength is not None and self.prev_frame == f_prev:
+        if cfg.track and follows and self.prev_strength is not None:
             carried = carry(self.prev_strength, fl.flow)
             count = carry(self.prev_count, fl.flow)
             if cfg.rest:
@@ -981,7 +982,7 @@ class MotionMasker:
                 # is carried back, unless it appears within BACKFILL_REGROW_FRAMES frames; while it
                 # keeps growing BACKFILL_REGROW-fold it is carried back again (an entering walker's
                 # backfill still stops at the frames it was not there in: the Lab checks in backfill())
-                if self.regrow is not None and prev_idx is not None and self.prev_frame_regrow == f_prev:
+                if self.regrow is not None and follows:
                     left, region, area = self.regrow
                     region = carry(region.astype(np.float32), fl.flow) >= 0.5
                     grown = components_touching(mask, region)
@@ -997,7 +998,7 @@ class MotionMasker:
                     else:  # a regrown object and a new one: the two must grow
                         regrow = (BACKFILL_REGROW_FRAMES, regrow[1] | obj | new, int((regrow[1] | obj).sum()))
                     new = obj
-            self.regrow, self.prev_frame_regrow = regrow, t
+            self.regrow = regrow
             if new.any():
                 changed.update(self.backfill(t, new))
         self.recent = (self.recent + [(t, rgb, np.asarray(w2c_t, np.float64))])[-max(cfg.window, 1):]
