@@ -30,7 +30,9 @@ For frame t the mask is ``M_t = M_global ∪ M_local ∪ M_seg`` (Eq. 7), plus m
   ``permanent_after`` frames: a confirmed mover stays masked (a chair put down is movable),
   also where a static map's render agrees with it once it has stopped, if the map disagreed
   with it in 5 frames of its evidence and it still looks as it did then (:func:`at_rest`: the
-  map absorbed the mover where it came to rest).
+  map absorbed the mover where it came to rest); and with such a track, once it holds most of its
+  mover's evidence, the whole object as the graph cut last held it while it moved
+  (:func:`object_snapshot`, :func:`snapshot_at_rest`: the pixels that kept evidence are a part).
 
 The long-term case (an object that stood still, then moved): when a mover is confirmed, its
 mask component is carried BACK through the stored frame-to-frame flows (:meth:`backfill`), so
@@ -114,6 +116,14 @@ REST_MAX_LAB_DISTANCE: float = 15.0
 REST_BLUR: int = 9
 #: ... in a track component where at most this fraction has fresh evidence (it stopped)
 REST_MAX_FRESH: float = 0.1
+#: masks.rest: the graph cut's object is the snapshot of a mover (kept, carried along the flow,
+#: while the cut holds less) when it covers at least this fraction of the mover's evidence: a
+#: mover that stops loses its evidence, and a camouflaged one the cut's hold on it, so what comes
+#: to rest is the object as last seen whole, not the pixels that kept evidence (moved seed 3: 35 %
+#: of the chair)
+REST_SNAPSHOT_HELD: float = 0.8
+#: ... and it comes to rest with a component whose evidence is at rest (at_rest) in this fraction
+REST_SNAPSHOT_MIN_REST: float = 0.5
 #: a confirmed track stays permanent within this many pixels (at 320 wide) of fb-consistent flow
 TRACK_VALID_PX: float = 2.0
 #: a new mover region must be this many times min_region to be carried back
@@ -229,7 +239,8 @@ class MaskConfig:
     max_backfill: int = 120
     #: a confirmed mover that stops stays masked where the static map's render agrees with it, if
     #: the map disagreed with it while it moved (:func:`at_rest`: the map absorbed the chair where
-    #: it was put down); for a map that holds the static scene (the rounds: refine.remask_trust_map)
+    #: it was put down), as the whole object the graph cut last held (:func:`object_snapshot`);
+    #: for a map that holds the static scene (the rounds: refine.remask_trust_map)
     rest: bool = False
     #: ... carrying back the new mover's whole object (segments: 'graphcut'), not its evidence
     #: component, and nothing where the graph cut dropped it unless the cut finds it within
@@ -555,6 +566,13 @@ def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next
     return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
 
 
+def carried_lab_distance(lab_prev: np.ndarray, lab_now: np.ndarray, flow_to_prev: np.ndarray) -> np.ndarray:
+    """(H, W) CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between each pixel of the current
+    frame and the pixel of the previous frame its flow lands on (what :func:`carry` takes from)."""
+    return np.linalg.norm(cv2.blur(lab_now.astype(np.float32), (3, 3))
+                          - carry(cv2.blur(lab_prev.astype(np.float32), (3, 3)), flow_to_prev), axis=-1)
+
+
 def at_rest(track: np.ndarray, fresh: np.ndarray, mover: np.ndarray, change: np.ndarray) -> np.ndarray:
     """The 8-connected components of ``track`` that stopped: at most REST_MAX_FRESH of their
     pixels carry fresh evidence (a walking person's track is mostly fresh), and their ``mover``
@@ -646,6 +664,37 @@ def object_extent(rgb: np.ndarray, seeds: np.ndarray, band_px: float, scale: flo
     return out
 
 
+def object_snapshot(cut: np.ndarray, evidence: np.ndarray, carried: np.ndarray, band_px: float) -> np.ndarray:
+    """The movers' whole-object snapshot, (H, W) bool: per evidence component, grown by ``band_px``
+    (the graph cut's reach), the cut's object ``cut`` where it holds at least REST_SNAPSHOT_HELD of
+    the component's ``evidence`` pixels and of its ``carried`` snapshot (of the previous frame),
+    else that snapshot: it shrinks no faster than that per frame (a mover that stops loses its
+    evidence, and the cut seeded by what is left holds less of it);
+    nothing away from the evidence (a track that died takes its snapshot along)."""
+    if not evidence.any():
+        return np.zeros_like(evidence)
+    r = max(1, int(round(band_px)))
+    near = cv2.dilate(evidence.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
+    n, lab = cv2.connectedComponents(near, connectivity=8)
+    area = np.bincount(lab[cut], minlength=n)
+    held = area >= REST_SNAPSHOT_HELD * np.maximum(np.bincount(lab[evidence], minlength=n),
+                                                   np.bincount(lab[carried], minlength=n))
+    return np.where(held[lab], cut, carried) & (lab > 0)
+
+
+def snapshot_at_rest(snapshot: np.ndarray, evidence: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """The 8-connected components of ``snapshot`` in which the ``rest`` pixels make up at least
+    REST_SNAPSHOT_MIN_REST of the ``evidence`` pixels: movers that stopped as a whole (a walker
+    whose one foot rests does not bring back the whole of its last snapshot)."""
+    if not (rest & snapshot).any():
+        return np.zeros_like(snapshot)
+    n, lab = cv2.connectedComponents(snapshot.astype(np.uint8), connectivity=8)
+    keep = np.bincount(lab[rest & evidence], minlength=n) >= REST_SNAPSHOT_MIN_REST * np.maximum(
+        np.bincount(lab[evidence], minlength=n), 1)
+    keep[0] = False
+    return keep[lab]
+
+
 def superpixels(rgb: np.ndarray, n_segments: int) -> tuple[np.ndarray, int]:
     """SLIC superpixels of an (H, W, 3) uint8 image at SEGMENT_SCALE, labels upsampled to
     (H, W) int32 (nearest). -> (labels, number of labels)."""
@@ -710,6 +759,8 @@ class MotionMasker:
         self.prev_moved: np.ndarray | None = None
         self.prev_look: np.ndarray | None = None
         self.prev_frame: int | None = None
+        #: masks.rest: the movers' last whole-object snapshot (object_snapshot)
+        self.prev_object: np.ndarray | None = None
         #: masks.backfill_extent: (frames left, region, area carried back) of the movers just confirmed
         self.regrow: tuple[int, np.ndarray, int] | None = None
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
@@ -957,9 +1008,24 @@ class MotionMasker:
             # the static teddy: a grown false alarm carried back through 30 frames took the teddy)
             mask = drop_small(object_extent(rgb, mask, cfg.seg_band_px, cfg.seg_scale, cfg.seg_iters),
                               self.min_pixels)
+            if cfg.rest:
+                # a mover come to rest keeps the whole object the cut last held while it moved
+                carried_obj = blank
+                if follows and self.prev_object is not None:
+                    carried_obj = carry(self.prev_object.astype(np.float32), fl.flow) >= 0.5
+                    if f_prev in self.lab:
+                        # only where the frame still looks like the pixel it was carried from: a
+                        # snapshot carried onto the background a mover just left would stay there
+                        carried_obj &= (carried_lab_distance(self.lab[f_prev], lab_img, fl.flow)
+                                        <= BACKFILL_MAX_LAB_DISTANCE)
+                snapshot = object_snapshot(mask, evidence_mask, carried_obj, cfg.seg_band_px * self.px)
+                mask |= snapshot_at_rest(snapshot, evidence_mask, rest)
+                self.prev_object = snapshot
             # the cut drops components its colour models cannot tell from their surroundings
             # (flow false alarms); a mover come to rest that the map absorbed stays (the chair)
             mask |= evidence_mask & rest
+        elif cfg.rest:
+            self.prev_object = None
         self.prev_strength, self.prev_count, self.prev_frame = strength, count, t
         self.prev_moved, self.prev_look = moved, look
         changed: dict[int, np.ndarray] = {}

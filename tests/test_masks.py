@@ -465,19 +465,74 @@ def test_a_mover_come_to_rest_stays_masked_where_the_map_absorbed_it():
     showed the bare wall while it slid and absorbed it once it stopped (its render is the frame
     from frame 12 on) agrees with the resting poster: its confirmed track (the ~40 % of the poster
     with evidence in 5 frames), which the map disagreed with while it moved, stays masked to the
-    end (a mover at rest is movable). A map that agreed with the frames all along (a confirmed
-    flow false alarm on static scene) lets the track go."""
+    end (a mover at rest is movable), and with it the whole poster as the graph cut last held it
+    while it slid (object_snapshot; the track alone: ~40 %). A map that agreed with the frames all
+    along (a confirmed flow false alarm on static scene) lets the track go."""
     n, stop = 22, 12
     K, frames, poses, depths, gts = _scene(n, mover_start=0, speed_px=2.0, mover_stop=stop)
     _, walls, _, _, _ = _scene(n, mover_start=0, speed_px=2.0, mover_stop=stop, appear=n)
     absorbed = [walls[t] if t < stop else frames[t] for t in range(n)]
 
-    def cover_at_rest(renders):
+    def at_rest(renders):
         m = _run(K, frames, poses, depths, renders, map_photo=True, map_veto=True, rest=True)
-        return np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in range(stop + 3, n)])
+        later = range(stop + 3, n)
+        return (np.mean([(m.masks[t] & gts[t]).sum() / gts[t].sum() for t in later]),
+                np.mean([(m.masks[t] & ~gts[t]).sum() / gts[t].sum() for t in later]))
 
-    assert cover_at_rest(absorbed) > 0.3
-    assert cover_at_rest(frames) < 0.05
+    cover, false_pos = at_rest(absorbed)
+    assert cover > 0.7 and false_pos < 0.15, (cover, false_pos)
+    assert at_rest(frames)[0] < 0.05
+
+
+def test_object_snapshot_keeps_the_object_as_last_held_whole():
+    """Per evidence component: the cut's object while it holds >= REST_SNAPSHOT_HELD of the
+    evidence and of the carried snapshot, else the carried snapshot; none away from evidence."""
+    h = w = 64
+
+    def box(y0, y1, x0, x1):
+        b = np.zeros((h, w), bool)
+        b[y0:y1, x0:x1] = True
+        return b
+
+    evidence, whole, none = box(20, 30, 20, 30), box(15, 35, 15, 35), np.zeros((h, w), bool)
+    assert (masks.object_snapshot(whole, evidence, none, 10.0) == whole).all()  # the cut holds it: taken
+    assert (masks.object_snapshot(evidence & box(20, 25, 20, 30), evidence, whole, 10.0) == whole).all()  # lost it
+    shrunk = box(17, 33, 17, 33)  # 256 px against 400 carried: shrinking faster than REST_SNAPSHOT_HELD
+    assert (masks.object_snapshot(shrunk, evidence, whole, 10.0) == whole).all()
+    assert (masks.object_snapshot(box(16, 34, 16, 34), evidence, whole, 10.0) == box(16, 34, 16, 34)).all()
+    far = box(50, 60, 50, 60)  # a snapshot whose track died
+    assert not masks.object_snapshot(none, evidence, far, 10.0).any()
+    assert not masks.object_snapshot(whole, none, whole, 10.0).any()
+
+
+def test_carried_lab_distance_is_small_where_the_flow_carries_the_same_look():
+    """The Lab distance between a frame and the previous frame taken along its flow: ~0 for a
+    texture that shifted by the flow, large where the frame shows something else (a mover left)."""
+    rng = np.random.default_rng(3)
+    prev = cv2.resize(rng.integers(0, 255, (12, 16, 3)).astype(np.uint8), (64, 48), interpolation=cv2.INTER_LINEAR)
+    now = np.roll(prev, 2, axis=1)  # the texture moved 2 px right: flow to prev is -2 px in x
+    now[10:20, 30:40] = (0, 128, 128)
+    flow = np.zeros((48, 64, 2), np.float32)
+    flow[..., 0] = -2.0
+    d = masks.carried_lab_distance(prev, now, flow)
+    assert np.median(d[5:45, 5:25]) < 1.0 and np.median(d[5:45, 45:60]) < 1.0
+    assert np.median(d[12:18, 32:38]) > masks.BACKFILL_MAX_LAB_DISTANCE
+
+
+def test_snapshot_at_rest_takes_movers_that_stopped_as_a_whole():
+    """A snapshot component comes back when its resting pixels make up >= REST_SNAPSHOT_MIN_REST
+    of its evidence: the chair put down, not a walker one foot of which rests."""
+    h = w = 64
+    snap = np.zeros((h, w), bool)
+    snap[5:25, 5:25] = snap[35:60, 35:60] = True
+    evidence = np.zeros((h, w), bool)
+    evidence[8:20, 8:20] = evidence[38:55, 38:55] = True
+    rest = np.zeros((h, w), bool)
+    rest[8:18, 8:20] = True  # 120 of the first's 144 evidence pixels
+    rest[38:42, 38:55] = True  # 68 of the second's 289
+    got = masks.snapshot_at_rest(snap, evidence, rest)
+    assert got[5:25, 5:25].all() and not got[30:].any()
+    assert not masks.snapshot_at_rest(snap, evidence, np.zeros((h, w), bool)).any()
 
 
 def test_backfill_does_not_paint_a_mover_onto_the_frames_before_it_appeared():
