@@ -62,7 +62,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   backfill: true          # a new mover's mask is carried back through earlier frames (long-term case)
   backfill_map: false     # ... not through frames whose static-map render reproduces it (the rounds: refine.remask_trust_map)
   backfill_extent: false  # ... carrying back the graph cut's whole object, not the evidence, again while it grows (the rounds: refine.remask_trust_map)
-  rest: false             # a confirmed mover that stops stays masked where the map absorbed it (the rounds: refine.remask_trust_map)
+  rest: false             # a confirmed mover that stops stays masked where the map absorbed it, as the whole object the cut last held (the rounds: refine.remask_trust_map)
   map_veto: false         # no evidence or track where the map's render reproduces the frame (the rounds: refine.remask_veto_from)
   max_backfill: 120
 keyframes:
