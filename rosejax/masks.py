@@ -554,23 +554,24 @@ def new_regions(mask: np.ndarray, tracked: np.ndarray, min_pixels: int) -> np.nd
     return keep[lab]
 
 
+def carried_lab_distance(lab_src: np.ndarray, lab_dst: np.ndarray, flow_dst_to_src: np.ndarray,
+                         border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
+    """(H, W) CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between each pixel p of ``lab_dst``
+    and the pixel p + flow(p) of ``lab_src`` (bilinear; what :func:`carry` takes from with the
+    default ``border``, 0 outside)."""
+    h, w = lab_dst.shape[:2]
+    grid = flowmod.pixel_grid(h, w) + flow_dst_to_src
+    taken = cv2.remap(cv2.blur(lab_src.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
+                      borderMode=border, borderValue=0.0)
+    return np.linalg.norm(cv2.blur(lab_dst.astype(np.float32), (3, 3)) - taken, axis=-1)
+
+
 def carry_mismatch(lab_prev: np.ndarray, lab_next: np.ndarray, flow_prev_to_next: np.ndarray,
                    region: np.ndarray) -> float:
     """Median CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between the pixels of ``region``
     in the earlier frame and the pixels of the later frame the flow sends them to."""
-    h, w = region.shape
-    grid = flowmod.pixel_grid(h, w) + flow_prev_to_next
-    a = cv2.blur(lab_prev.astype(np.float32), (3, 3))
-    b = cv2.remap(cv2.blur(lab_next.astype(np.float32), (3, 3)), grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_REPLICATE)
-    return float(np.median(np.linalg.norm(a[region] - b[region], axis=-1)))
-
-
-def carried_lab_distance(lab_prev: np.ndarray, lab_now: np.ndarray, flow_to_prev: np.ndarray) -> np.ndarray:
-    """(H, W) CIE Lab distance (OpenCV 8-bit Lab, 3x3-smoothed) between each pixel of the current
-    frame and the pixel of the previous frame its flow lands on (what :func:`carry` takes from)."""
-    return np.linalg.norm(cv2.blur(lab_now.astype(np.float32), (3, 3))
-                          - carry(cv2.blur(lab_prev.astype(np.float32), (3, 3)), flow_to_prev), axis=-1)
+    d = carried_lab_distance(lab_next, lab_prev, flow_prev_to_next, cv2.BORDER_REPLICATE)
+    return float(np.median(d[region]))
 
 
 def at_rest(track: np.ndarray, fresh: np.ndarray, mover: np.ndarray, change: np.ndarray) -> np.ndarray:
