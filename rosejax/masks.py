@@ -102,8 +102,12 @@ BACKFILL_MOVER_FRAMES: int = 5
 #: graph-cut object is carried back again once it has grown by more than this factor over what was
 #: carried back (or the cut had dropped it), and again within as many frames of that regrowth:
 #: the cut holds a part of a just-lifted camouflaged object, or nothing (moved seed 1: nothing at
-#: confirmation, 57 % of the chair a frame later, 91 % two frames later)
-BACKFILL_REGROW: float = 1.3
+#: confirmation, 57 % of the chair a frame later, 91 % two frames later; seed 4: 55 / 67 / 74 %
+#: of it, with 312 / 248 / 124 false pixels: 1.15 carries back the 74 %, 1.3 did not). Replays of
+#: the last round, 1.3 -> 1.15: moved seeds 0 / 1 / 3 / 4 100 / 100 / 100 / 51 -> 100 / 100 / 100 /
+#: 87 % of the frames, IoU 0.688 / 0.565 / 0.516 / 0.415 -> 0.688 / 0.612 / 0.516 / 0.459;
+#: teddy_walker_dev 0.736 -> 0.736
+BACKFILL_REGROW: float = 1.15
 #: ... within this many frames of the confirmation (or of the last regrowth)
 BACKFILL_REGROW_FRAMES: int = 2
 #: a confirmed track pixel that the map has disagreed with in BACKFILL_MOVER_FRAMES frames of
@@ -231,8 +235,16 @@ class MaskConfig:
     dilate_px: int = 1
     #: robust estimator of each reference's fundamental matrix (F_METHODS)
     f_method: str = "usac_fast"
-    #: OpenCV DIS preset for the mask flows
-    flow_preset: str = "fast"
+    #: OpenCV DIS preset for the mask flows ('fast' is off by 1.5-2.4 px on a plaid moving 4 px per
+    #: frame even one frame back, 'medium' by 0.1-0.2 px; see flow_chain)
+    flow_preset: str = "medium"
+    #: the local window's flows I_t -> I_{t-k}, k > 1, chained from the flow I_t -> I_{t-1} and
+    #: I_{t-1}'s flow to I_{t-k} (:func:`rosejax.geometry.flow.chain_flows`) instead of computed
+    #: directly: a direct flow over k frames aliases on periodic texture that moves about a period
+    #: in between. Its links' errors are shared by the older references, which min_votes counts as
+    #: independent: on the ideal-map walker of tests/test_masks.py, online settings, more false
+    #: alarms than direct flows; in the rounds (the map's tests) fewer (see README, Known limits)
+    flow_chain: bool = True
     #: propagate new movers backward through earlier frames (the long-term case) ...
     backfill: bool = True
     #: ... at most this many frames
@@ -274,6 +286,7 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(isinstance(cfg.map_photo, bool), "map_photo", "true or false")
     need(isinstance(cfg.backfill_map, bool), "backfill_map", "true or false")
     need(isinstance(cfg.map_veto, bool), "map_veto", "true or false")
+    need(isinstance(cfg.flow_chain, bool), "flow_chain", "true or false")
 
 
 # --- pure JAX kernels --------------------------------------------------------------------------
@@ -764,6 +777,8 @@ class MotionMasker:
         self.prev_object: np.ndarray | None = None
         #: masks.backfill_extent: (frames left, region, area carried back) of the movers just confirmed
         self.regrow: tuple[int, np.ndarray, int] | None = None
+        #: masks.flow_chain: the previous call's flows to its local references, by reference frame
+        self.prev_flows: dict[int, flowmod.FlowResult] = {}
         #: frame t -> flow from t to the previous processed frame (float16, for backfill)
         self.back_flows: dict[int, tuple[int, np.ndarray]] = {}
         self.masks: dict[int, np.ndarray] = {}
@@ -809,17 +824,26 @@ class MotionMasker:
 
     # -- one frame --
     def _evidence(self, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None,
-                  w2c_t: np.ndarray, ref_masks: list, has_global: bool, agree: np.ndarray | None = None):
+                  w2c_t: np.ndarray, ref_masks: list, has_global: bool, agree: np.ndarray | None = None,
+                  chain: list[flowmod.FlowResult | None] | None = None):
         """Flows I_t -> each reference (rgb, w2c), F per flow, per-reference evidence (R, H, W)
         bool: the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test when I_t has a
         map depth; then the long-term keyframe's reveal veto on the local references. ``agree``:
-        where the static map's render matches I_t (:func:`map_agrees`), or None."""
+        where the static map's render matches I_t (:func:`map_agrees`), or None. ``chain[r]``
+        (masks.flow_chain): the previous frame's flow to reference r, which the flow I_t -> I_{t-1}
+        (the reference before r, computed directly) is chained with; None: computed directly."""
         cfg = self.cfg
         flows, valid, Fs = [], [], []
         if not refs:
             return [], np.zeros((0, self.h, self.w), bool)
-        for im, _ in refs:
-            fl = flowmod.flow_with_check(rgb, im, preset=cfg.flow_preset, dis=self.dis)
+        step = None
+        for r, (im, _) in enumerate(refs):
+            if chain is not None and chain[r] is not None and step is not None:
+                fl = flowmod.chain_flows(step, chain[r])
+            else:
+                fl = flowmod.flow_with_check(rgb, im, preset=cfg.flow_preset, dis=self.dis)
+                if chain is not None and r + 1 < len(chain) and chain[r + 1] is not None:
+                    step = fl
             try:
                 res = epipolar.estimate_fundamental(fl.flow, fl.confidence, min_confidence=F_MIN_CONFIDENCE,
                                                     max_points=F_MAX_POINTS, method=F_METHODS[cfg.f_method])
@@ -901,7 +925,15 @@ class MotionMasker:
             refs.append((im, T))
             ref_masks.append(self.masks.get(f))
             names.append(f"local{t - f}")
-        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global", agree)
+        chain = None
+        if cfg.flow_chain and window and self.prev_frame == window[-1][0]:
+            # I_t -> I_{t-1} is computed, and chained with I_{t-1}'s flows to the older window frames
+            chain = [None] * (len(refs) - len(window)) + [None] + [self.prev_flows.get(f) for f, _, _ in
+                                                                    reversed(window[:-1])]
+        flows, ev = self._evidence(rgb, refs, depth, w2c_t, ref_masks, bool(names) and names[0] == "global", agree,
+                                   chain)
+        if cfg.flow_chain:
+            self.prev_flows = {f: flows[len(refs) - len(window) + i] for i, (f, _, _) in enumerate(reversed(window))}
         tex = textured(rgb)
         votes = ev.sum(axis=0) if len(refs) else np.zeros((self.h, self.w), int)
         raw = drop_small((votes >= min(cfg.min_votes, len(refs))) & tex, self.min_pixels) if len(refs) else blank

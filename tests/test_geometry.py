@@ -81,6 +81,48 @@ def test_fb_error_flags_inconsistent_flow():
     assert not valid[5:10, 5:10].any() and valid[12:, 12:].all() and np.allclose(conf[12:, 12:], 1)
 
 
+def test_compose_flows_matches_its_reference_and_adds_translations():
+    r = np.random.default_rng(1)
+    smooth = lambda: cv2.GaussianBlur(r.normal(0, 4, (30, 40, 2)).astype(np.float32), (0, 0), 4.0)
+    a, b = smooth(), smooth()
+    fast, inside = flow.compose_flows(a, b)
+    np.testing.assert_allclose(fast, flow.compose_flows_reference(a, b), atol=0.02)  # cv2's 1/32 px weights
+    # constant flows add; targets leaving the middle image are flagged
+    c, inside = flow.compose_flows(np.full((30, 40, 2), (3.0, -2.0), np.float32), np.full((30, 40, 2), (1.0, 5.0), np.float32))
+    assert np.allclose(c, (4.0, 3.0))
+    assert not inside[:, -3:].any() and not inside[:2].any() and inside[2:, :-3].all()
+
+
+def test_chained_flow_follows_a_periodic_texture_that_the_direct_flow_aliases():
+    # a plaid of period 5 px on a patch moving 4 px per frame over a static random background: the
+    # direct flow three and four frames back takes the plaid for the background, the chain does not
+    r = np.random.default_rng(0)
+    bg = cv2.GaussianBlur(r.uniform(0, 255, (160, 240)).astype(np.uint8), (0, 0), 1.5)
+    v, u = np.mgrid[0:60, 0:80]
+    plaid = (127 + 60 * np.sin(2 * np.pi * u / 5) + 40 * np.sin(2 * np.pi * v / 5 + 1)).astype(np.uint8)
+
+    def frame(k):
+        im = bg.copy()
+        im[50:110, 60 + 4 * k:140 + 4 * k] = plaid
+        return np.dstack([im] * 3)
+
+    ims = [frame(k) for k in range(5)]
+    dis = flow.make_dis("medium")
+    steps = [flow.flow_with_check(ims[k], ims[k - 1], "medium", dis=dis) for k in range(4, 0, -1)]
+    inner = (slice(55, 105), slice(81, 151))  # on the patch in frame 4, away from its border
+    chained = steps[0]
+    for n in range(2, 5):
+        chained = flow.chain_flows(chained, steps[n - 1])
+        direct = flow.flow_with_check(ims[4], ims[4 - n], "medium", dis=dis)
+        assert np.median(np.abs(chained.flow[inner][..., 0] + 4 * n)) < 0.1
+        assert np.median(np.abs(chained.flow[inner][..., 1])) < 0.1
+        assert chained.valid[inner].mean() > 0.95
+        if n >= 3:
+            assert np.median(np.abs(direct.flow[inner][..., 0] + 4 * n)) > 5  # aliased
+    # the background is static in every link
+    assert np.median(np.abs(chained.flow[:40])) < 0.1 and chained.valid[:40].mean() > 0.9
+
+
 def test_bad_inputs_raise_input_error():
     with pytest.raises(InputError):
         flow.make_dis("slow")

@@ -335,6 +335,7 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("mapping.carve=-0.1", "mapping.carve"), ("mapping.carve=nan", "mapping.carve"),
                      ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor"),
                      ("refine.remask_trust_map=2", "refine.remask_trust_map"), ("masks.map_photo=maybe", "masks.map_photo"),
+                     ("masks.flow_chain=2", "masks.flow_chain"), ("masks.flow_preset=slow", "masks.flow_preset"),
                      ("refine.remask_veto_from=-1", "refine.remask_veto_from"),
                      ("refine.remask_veto_from=1.5", "refine.remask_veto_from"),
                      ("refine.remask_veto_from=true", "refine.remask_veto_from"), ("masks.map_veto=2", "masks.map_veto"),

@@ -57,7 +57,8 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   permanent_after: 5      # a track with evidence in 5 frames stops fading (a moved chair stays masked)
   min_region: 0.002       # evidence regions below this fraction of the image are noise
   dilate_px: 1
-  flow_preset: fast
+  flow_preset: medium     # DIS preset of the mask flows (fast: 1.5-2.4 px off on a plaid moving 4 px/frame, one frame back)
+  flow_chain: true        # the window's flows to t-2.. chained from the flow to t-1 and t-1's (direct ones alias on periodic texture)
   f_method: usac_fast     # F per reference: usac_fast, ransac (OpenCV classic: ~15 ms per frame faster, worse ATE on `moved`) or magsac
   backfill: true          # a new mover's mask is carried back through earlier frames (long-term case)
   backfill_map: false     # ... not through frames whose static-map render reproduces it (the rounds: refine.remask_trust_map)

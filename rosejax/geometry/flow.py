@@ -135,3 +135,52 @@ def flow_with_check(image0: np.ndarray, image1: np.ndarray, preset: str = DEFAUL
     err = fb_error(fw, bw)
     valid, conf = fb_confidence(err, fb_threshold)
     return FlowResult(fw, bw, err, valid, conf)
+
+
+def compose_flows(flow_ab: np.ndarray, flow_bc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flows a -> b and b -> c (H, W, 2) -> (flow a -> c (H, W, 2) float32, inside (H, W) bool).
+
+    ``f_ac(p) = f_ab(p) + f_bc(p + f_ab(p))``, f_bc sampled bilinearly; ``inside``: p's target in
+    b lies inside b (elsewhere f_bc is undefined and the result is meaningless).
+    """
+    h, w = flow_ab.shape[:2]
+    target = pixel_grid(h, w) + flow_ab
+    inside = ((target[..., 0] >= -0.5) & (target[..., 0] <= w - 0.5)
+              & (target[..., 1] >= -0.5) & (target[..., 1] <= h - 0.5))
+    return (flow_ab + sample_bilinear(np.asarray(flow_bc, np.float32), target)).astype(np.float32), inside
+
+
+def compose_flows_reference(flow_ab: np.ndarray, flow_bc: np.ndarray) -> np.ndarray:
+    """Slow per-pixel reference of :func:`compose_flows`'s flow (bilinear, border-replicated)."""
+    h, w = flow_ab.shape[:2]
+    out = np.zeros((h, w, 2), np.float64)
+    for v in range(h):
+        for u in range(w):
+            x = min(max(u + float(flow_ab[v, u, 0]), 0.0), w - 1.0)
+            y = min(max(v + float(flow_ab[v, u, 1]), 0.0), h - 1.0)
+            x0, y0 = min(int(np.floor(x)), w - 2), min(int(np.floor(y)), h - 2)
+            ax, ay = x - x0, y - y0
+            s = ((1 - ax) * (1 - ay) * flow_bc[y0, x0] + ax * (1 - ay) * flow_bc[y0, x0 + 1]
+                 + (1 - ax) * ay * flow_bc[y0 + 1, x0] + ax * ay * flow_bc[y0 + 1, x0 + 1])
+            out[v, u] = flow_ab[v, u] + s
+    return out
+
+
+def chain_flows(step: FlowResult, earlier: FlowResult, fb_threshold: float = FB_THRESHOLD_PX) -> FlowResult:
+    """The flow a -> c (with its forward-backward check) chained from ``step`` a -> b and
+    ``earlier`` b -> c.
+
+    Why: a direct flow over several frames aliases on periodic texture that moves about a period
+    between its ends (measured on the synthetic `moved` preset, seed 4: a ~5 px plaid moving
+    ~4 px/frame, DIS medium off by a median 15 px three frames back, against 0.3 px chained from
+    frame-to-frame flows). The forward flows and the backward flows are composed separately, so
+    the check of the chained pair fails where either link failed (an occlusion in between).
+    """
+    fw, inside_fw = compose_flows(step.flow, earlier.flow)
+    bw, inside_bw = compose_flows(earlier.flow_bw, step.flow_bw)
+    h, w = fw.shape[:2]
+    # the backward chain's own broken links are the backward flow's, seen at the forward target
+    broken_bw = sample_bilinear((~inside_bw).astype(np.float32)[..., None], pixel_grid(h, w) + fw) > 0
+    err = np.where(inside_fw & ~broken_bw.reshape(h, w), fb_error(fw, bw), np.float32(np.inf))
+    valid, conf = fb_confidence(err, fb_threshold)
+    return FlowResult(fw, bw, err.astype(np.float32), valid, conf)
