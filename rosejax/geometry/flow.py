@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from rosejax.errors import InputError
+from rosejax.geometry.warp import inside_image
 
 #: DIS presets by name; MEDIUM is the accuracy/speed point measured in MODELS.md (0.17 px, ~39 ms
 #: at 640x480 on 2 cores), FAST/ULTRAFAST trade accuracy for 3-6x speed
@@ -109,9 +110,7 @@ def fb_error(flow_fw: np.ndarray, flow_bw: np.ndarray) -> np.ndarray:
     target = pixel_grid(h, w) + flow_fw  # (H, W, 2)
     back = sample_bilinear(flow_bw, target) + flow_fw  # (H, W, 2)
     err = cv2.magnitude(np.ascontiguousarray(back[..., 0]), np.ascontiguousarray(back[..., 1]))
-    inside = ((target[..., 0] >= -0.5) & (target[..., 0] <= w - 0.5)
-              & (target[..., 1] >= -0.5) & (target[..., 1] <= h - 0.5))
-    return np.where(inside, err, np.float32(np.inf))
+    return np.where(inside_image(target, (w, h)), err, np.float32(np.inf))
 
 
 def fb_confidence(err: np.ndarray, threshold: float = FB_THRESHOLD_PX
@@ -145,9 +144,8 @@ def compose_flows(flow_ab: np.ndarray, flow_bc: np.ndarray) -> tuple[np.ndarray,
     """
     h, w = flow_ab.shape[:2]
     target = pixel_grid(h, w) + flow_ab
-    inside = ((target[..., 0] >= -0.5) & (target[..., 0] <= w - 0.5)
-              & (target[..., 1] >= -0.5) & (target[..., 1] <= h - 0.5))
-    return (flow_ab + sample_bilinear(np.asarray(flow_bc, np.float32), target)).astype(np.float32), inside
+    return ((flow_ab + sample_bilinear(np.asarray(flow_bc, np.float32), target)).astype(np.float32),
+            inside_image(target, (w, h)))
 
 
 def compose_flows_reference(flow_ab: np.ndarray, flow_bc: np.ndarray) -> np.ndarray:
