@@ -1,8 +1,8 @@
-"""Build of the optional native compositing kernel (rosejax.render._rasterc).
+"""Build of the optional native compositing kernel (rosejax.raster._rasterc).
 
 All project metadata lives in pyproject.toml; this file only adds the C extension. The
 extension is optional: if it cannot be compiled, the install still succeeds and rosejax uses
-its pure-JAX compositing (``rosejax.render.native.available()`` is then False).
+its pure-JAX compositing (``rosejax.raster.native.available()`` is then False).
 
 Flags: -O3, -march=x86-64-v2 on x86-64 when the compiler knows it (never -march=native: wheels
 may move between machines; the AVX2 and AVX-512 versions of the kernels are compiled in as
@@ -70,8 +70,8 @@ class OptionalBuildExt(build_ext):
 setup(
     ext_modules=[
         Extension(
-            "rosejax.render._rasterc",
-            sources=["rosejax/render/_native/raster.c"],
+            "rosejax.raster._rasterc",
+            sources=["rosejax/raster/_native/raster.c"],
             optional=True,
         )
     ],

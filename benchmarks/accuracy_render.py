@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rosejax import Camera, Gaussians
-from rosejax.render import render
-from rosejax.render.reference import render_reference
+from rosejax.raster import render
+from rosejax.raster.reference import render_reference
 
 
 def scene(n, seed, d):

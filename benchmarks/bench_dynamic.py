@@ -49,7 +49,7 @@ def run(seq: Path, out: Path, sets: list[str]) -> dict:
 
 
 def render(run_dir: Path, out: Path, size=(320, 240)) -> Path:
-    subprocess.run([sys.executable, "-m", "rosejax.render", str(run_dir), "--out", str(out), "--frames", "all",
+    subprocess.run([sys.executable, "-m", "rosejax.raster", str(run_dir), "--out", str(out), "--frames", "all",
                     "--size", f"{size[0]}x{size[1]}"], check=True, cwd=ROOT)
     return out
 

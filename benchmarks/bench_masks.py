@@ -1,4 +1,4 @@
-"""Motion masks alone, fed an ideal static map: fast iteration on rosejax.masks without SLAM.
+"""Motion masks alone, fed an ideal static map: fast iteration on rosejax.frontend.masks without SLAM.
 
     python benchmarks/bench_masks.py DYN_SEQ STATIC_SEQ RUN_DIR RENDER_DIR [--frames N]
                                      [--keyframe-every K] [--render] [key=value ...]
@@ -6,13 +6,13 @@
 The masker runs over DYN_SEQ (with GT masks) using, for each frame, the pose and the rendered
 depth of the same-timestamp frame of STATIC_SEQ from a finished run on it: RUN_DIR is
 ``python -m rosejax.run STATIC_SEQ --out RUN_DIR``, RENDER_DIR is
-``python -m rosejax.render RUN_DIR --out RENDER_DIR --frames all``. Example (teddy_walker_dev
+``python -m rosejax.raster RUN_DIR --out RENDER_DIR --frames all``. Example (teddy_walker_dev
 against a clean teddy run): the map contains no walker, the poses are self-consistent. Every
 K-th frame becomes a long-term keyframe candidate. key=value pairs override MaskConfig fields.
 Prints mean / pooled IoU, precision, recall and the median mask milliseconds per frame.
 
 ``--render``: the mask step as the pipeline runs it. The map (RUN_DIR/gaussians.ply) is rendered
-at each pose for its depth and colour (``rosejax.pipeline._map_views``, at masks.map_scale of the
+at each pose for its depth and colour (``rosejax.pipeline.driver._map_views``, at masks.map_scale of the
 working size: override it as ``map_scale=1``), and the time per frame
 includes the render; the render alone is reported too. RENDER_DIR is not read then.
 """
@@ -30,7 +30,7 @@ import numpy as np
 
 from rosejax.eval.masks import sequence_mask_metrics
 from rosejax.io import open_sequence, read_calibration, read_tum_trajectory
-from rosejax.masks import MaskConfig, MotionMasker
+from rosejax.frontend.masks import MaskConfig, MotionMasker
 
 
 def main() -> int:
@@ -88,10 +88,10 @@ def _report(masker, seq, n, ms, kw, label=""):
 def _with_render(args, cfg, seq, clean, traj, cts, K, size) -> int:
     import jax.numpy as jnp
 
-    from rosejax.pipeline import _map_views, mask_camera
-    from rosejax.ply import read_gaussians_ply
-    from rosejax.state import GaussianPool
-    from rosejax.types import Camera
+    from rosejax.pipeline.driver import _map_views, mask_camera
+    from rosejax.io.ply import read_gaussians_ply
+    from rosejax.core.state import GaussianPool
+    from rosejax.core.types import Camera
 
     g = read_gaussians_ply(Path(args.run) / "gaussians.ply")
     n_g = int(g.means.shape[0])

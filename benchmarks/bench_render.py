@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rosejax import Camera, Gaussians
-from rosejax.render import capacity_for, render_with_capacity, required_capacity
+from rosejax.raster import capacity_for, render_with_capacity, required_capacity
 
 
 def random_scene(n: int, seed: int = 0, d: int = 16) -> Gaussians:

@@ -31,7 +31,7 @@ def bench(path: Path, overrides: list[str]) -> dict:
     from rosejax.config import load_config
     from rosejax.eval import compute_ate
     from rosejax.io import open_sequence
-    from rosejax.pipeline import run_slam
+    from rosejax.pipeline.driver import run_slam
     from rosejax.run import calibration_arg
 
     cfg = load_config(None, overrides)

@@ -1,5 +1,5 @@
 """Record the offline mask rounds' inputs of a run once, then replay the masker on them: a change
-to rosejax.masks is judged in a minute or two instead of a whole run per sequence.
+to rosejax.frontend.masks is judged in a minute or two instead of a whole run per sequence.
 
     python benchmarks/replay_masks.py record SEQ_DIR REC.pkl [--out RUN_DIR] [--set key=value ...]
     python benchmarks/replay_masks.py replay REC.pkl SEQ_DIR [--mask field=value ...] [--const NAME=value ...]
@@ -8,7 +8,7 @@ record: runs the whole pipeline (as ``python -m rosejax.run``) and pickles what 
 round gives the masker: every frame's image, final pose and the refined map's depth and colour,
 the keyframes, the camera and the round's MaskConfig (~30-90 MB per sequence).
 replay: a fresh masker over the recorded frames, with MaskConfig fields (--mask) or module
-constants of rosejax.masks (--const) overridden; prints, against SEQ_DIR's GT masks where there
+constants of rosejax.frontend.masks (--const) overridden; prints, against SEQ_DIR's GT masks where there
 are any, the share of frames where >= 50 % of the GT is masked (the `moved` criterion), the mean
 IoU over frames with a GT file, and the mean masked share of the frame.
 
@@ -44,7 +44,7 @@ def _value(old, text: str):
 
 
 def record(seq_dir: str, rec: str, out: str | None, sets: list[str]) -> int:
-    import rosejax.pipeline as pipeline
+    import rosejax.pipeline.driver as pipeline
     from rosejax.run import main as run_main
 
     original, map_views = pipeline.remask_with_map, pipeline._map_views
@@ -79,7 +79,7 @@ def record(seq_dir: str, rec: str, out: str | None, sets: list[str]) -> int:
 
 
 def replay(rec: str, seq_dir: str, fields: list[str], consts: list[str]) -> int:
-    import rosejax.masks as masks
+    import rosejax.frontend.masks as masks
     from rosejax.io import open_sequence
 
     with open(rec, "rb") as f:
@@ -87,7 +87,7 @@ def replay(rec: str, seq_dir: str, fields: list[str], consts: list[str]) -> int:
     for kv in consts:
         name, _, text = kv.partition("=")
         if not hasattr(masks, name):
-            raise SystemExit(f"replay_masks: rosejax.masks has no constant {name}")
+            raise SystemExit(f"replay_masks: rosejax.frontend.masks has no constant {name}")
         setattr(masks, name, _value(getattr(masks, name), text))
     mcfg = r["mcfg"]
     for kv in fields:
@@ -136,7 +136,7 @@ def main() -> int:
     b.add_argument("rec")
     b.add_argument("seq")
     b.add_argument("--mask", action="append", default=[], help="MaskConfig field=value")
-    b.add_argument("--const", action="append", default=[], help="rosejax.masks constant NAME=value")
+    b.add_argument("--const", action="append", default=[], help="rosejax.frontend.masks constant NAME=value")
     args = ap.parse_args()
     if args.cmd == "record":
         return record(args.seq, args.rec, args.out, args.set)

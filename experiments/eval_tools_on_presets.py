@@ -20,7 +20,7 @@ import numpy as np
 
 from rosejax.io import read_tum_trajectory, write_tum_trajectory
 from rosejax.io.trajectory import Trajectory
-from rosejax.mesh import tsdf_fusion
+from rosejax.backend.mesh import tsdf_fusion
 
 PY = sys.executable
 

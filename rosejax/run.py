@@ -66,8 +66,8 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
     """Write every output into a temporary sibling of ``out`` and rename it into place."""
     from rosejax.io import Trajectory, write_tum_trajectory
     from rosejax.io.calibration import Calibration, write_calibration_json
-    from rosejax.mesh import tsdf_fusion
-    from rosejax.ply import write_gaussians_ply
+    from rosejax.backend.mesh import tsdf_fusion
+    from rosejax.io.ply import write_gaussians_ply
     import jax
 
     seq = result.sequence
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
         raise InputError("expected a sequence folder or --demo (not both)")
     cfg = load_config(args.config, args.set)
     from rosejax.io import open_sequence
-    from rosejax.pipeline import run_slam, validate_config
+    from rosejax.pipeline.driver import run_slam, validate_config
 
     validate_config(cfg)
     lines: list[str] = []

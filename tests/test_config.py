@@ -3,7 +3,7 @@ import yaml
 
 from rosejax.config import defaults, load_config, save_config
 from rosejax.errors import InputError
-from rosejax.pipeline import step_params, validate_config
+from rosejax.pipeline.driver import step_params, validate_config
 
 
 def test_defaults_reach_the_step_parameters():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rosejax.geometry.warp import sample_bilinear, sample_bilinear_reference
-from rosejax.keyframes import (
+from rosejax.core.keyframes import (
     background_depth,
     occlusion_transfer,
     occlusion_transfer_reference,
@@ -18,15 +18,15 @@ from rosejax.keyframes import (
     slot_probabilities,
     slot_weights,
 )
-from rosejax.losses import (
+from rosejax.core.losses import (
     occlusion_loss,
     semantic_consistency_loss,
     semantic_consistency_reference,
     semantic_consistency_terms,
     weighted_l1,
 )
-from rosejax.render import render
-from rosejax.types import Camera, Gaussians
+from rosejax.raster import render
+from rosejax.core.types import Camera, Gaussians
 from tests.helpers import small_camera, tilted_pose
 
 TAU = 0.9
@@ -237,7 +237,7 @@ def test_occlusion_loss_is_the_l1_on_the_occluded_static_pixels():
 
 
 def test_push_keyframe_stores_features_and_starts_an_empty_occlusion_buffer():
-    from rosejax.state import empty_ring, push_keyframe
+    from rosejax.core.state import empty_ring, push_keyframe
 
     ring = empty_ring(2, 4, 3, feature_dim=2)
     feats = jnp.arange(24, dtype=jnp.float32).reshape(3, 4, 2)
@@ -255,8 +255,8 @@ def test_push_keyframe_stores_features_and_starts_an_empty_occlusion_buffer():
 
 
 def test_spawned_gaussians_take_the_target_features():
-    from rosejax.slam import StepParams, seed_grid, spawn
-    from rosejax.state import empty_pool
+    from rosejax.core.step import StepParams, seed_grid, spawn
+    from rosejax.core.state import empty_pool
 
     cam = small_camera(16, 12, f=14.0)
     params = StepParams(capacity=1 << 12)
@@ -277,7 +277,7 @@ def _scene(n_frames=3, size=(24, 18)):
 
 
 def _step_inputs(seq, i, params, static, feats, track):
-    from rosejax.pipeline import _inputs
+    from rosejax.pipeline.driver import _inputs
 
     h, w = seq.rgb[i].shape[:2]
     ones = np.ones((h, w), np.float32)
@@ -287,8 +287,8 @@ def _step_inputs(seq, i, params, static, feats, track):
 
 
 def test_keyframe_step_records_the_occlusion_and_maps_the_features():
-    from rosejax.slam import StepParams, slam_step
-    from rosejax.state import init_state
+    from rosejax.core.step import StepParams, slam_step
+    from rosejax.core.state import init_state
 
     seq = _scene()
     cam = seq.camera()
@@ -314,7 +314,7 @@ def test_keyframe_step_records_the_occlusion_and_maps_the_features():
     assert not bool(jnp.any(ring.occluded[:2] & ring.masks[:2]))
     np.testing.assert_allclose(np.asarray(ring.features[2]), target)
     # the map renders the semantic target on its silhouette
-    from rosejax.render import render
+    from rosejax.raster import render
 
     out = render(state.pool.renderable(), jnp.asarray(seq.w2c[2], jnp.float32), cam)
     sil = jnp.asarray(np.asarray(out.alpha) > 0.9, jnp.float32)
@@ -325,8 +325,8 @@ def test_keyframe_step_records_the_occlusion_and_maps_the_features():
 
 def test_new_terms_vanish_without_features_and_movers():
     """All-static masks and zero features: the defaults give the step without the new terms."""
-    from rosejax.slam import StepParams, slam_step
-    from rosejax.state import init_state
+    from rosejax.core.step import StepParams, slam_step
+    from rosejax.core.state import init_state
 
     seq = _scene(2)
     cam = seq.camera()
@@ -348,7 +348,7 @@ def test_new_terms_vanish_without_features_and_movers():
 
 
 def test_mapping_loss_adds_l_sc_with_gradients_through_the_chosen_renders(two_views):
-    from rosejax.slam import StepParams, _mapping_loss, _View
+    from rosejax.core.step import StepParams, _mapping_loss, _View
 
     cam, g, w2c_t, w2c_j, out_t, _ = two_views
     ones = jnp.ones((21, 33))

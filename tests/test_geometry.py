@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from rosejax.errors import InputError
-from rosejax.geometry import epipolar, flow, twoview, warp
+from rosejax.frontend import flow
+from rosejax.geometry import epipolar, warp
+from rosejax.init import twoview
 
 TEDDY = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_teddy"
 

@@ -213,7 +213,7 @@ def test_teddy_sequence_statistics_and_frames():
 
 @needs_data
 def test_teddy_working_resolution():
-    from rosejax.types import Camera
+    from rosejax.core.types import Camera
 
     seq = open_sequence(TEDDY, size=(320, 240))
     cam = Camera(535.4, 539.2, 320.1, 247.6, 640, 480).scaled(320, 240)

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rosejax.lie import rotation_angle_deg, se3_exp, so3_exp
+from rosejax.core.lie import rotation_angle_deg, se3_exp, so3_exp
 
 
 def test_so3_exp_matches_scipy_and_is_smooth_at_zero():

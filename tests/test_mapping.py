@@ -1,4 +1,4 @@
-"""Seeding, densification and pruning decisions of the mapper."""
+"""Seeding, carving and the global refinement of the map."""
 
 import functools
 
@@ -8,14 +8,8 @@ import numpy as np
 import pytest
 
 from rosejax.data.synthetic import generate
-from rosejax.mapping import (
-    MappingConfig,
-    densify_mask,
-    prune_mask,
-    seed_from_depth,
-    select,
-)
-from rosejax.render import render
+from rosejax.backend.reseed import seed_from_depth
+from rosejax.raster import render
 
 
 def test_seeded_map_lies_on_the_depth_and_skips_masked_pixels():
@@ -31,25 +25,9 @@ def test_seeded_map_lies_on_the_depth_and_skips_masked_pixels():
     assert np.median(np.abs(depth[ok] - s.depth[0][ok]) / s.depth[0][ok]) < 0.02
 
 
-def test_densify_where_transparent_or_occluding_and_prune_transparent_or_huge():
-    alpha = np.array([[0.1, 0.95], [0.95, 0.95]])
-    rendered = np.array([[0.2, 2.0 * 0.95], [2.0 * 0.95, 2.0 * 0.95]])  # expected depth = alpha x 2 m
-    depth = np.array([[2.0, 1.0], [1.9, 2.0]])
-    invalid = np.array([[False, False], [False, True]])
-    # transparent pixel, a surface 1 m in front of the map, a consistent one, a masked one
-    np.testing.assert_array_equal(densify_mask(alpha, rendered, depth, invalid), [[True, True], [False, False]])
-    s = generate("static", frames=2, size=(32, 24))
-    g = seed_from_depth(s.rgb, s.depth, s.masks, s.c2w, s.K, stride=4)
-    g = g.__class__(g.means, g.log_scales.at[0].set(jnp.log(5.0)), g.quats, g.opacity_logits.at[1].set(-9.0),
-                    g.colors, g.features)
-    keep = prune_mask(g, list(s.c2w), MappingConfig())
-    assert not keep[0] and not keep[1] and keep[2:].all()
-    assert select(g, keep).count == g.count - 2
-
-
 def _two_view_scene():
     """60 random Gaussians rendered from two poses -> (camera, Gaussians, refinement Views)."""
-    from rosejax.refine import Views
+    from rosejax.backend.refine import Views
     from tests.helpers import random_gaussians, small_camera, tilted_pose
 
     cam = small_camera()
@@ -73,9 +51,9 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
     poses and focal held) brings the colour error down; 0 iterations return the pool as given."""
     import equinox as eqx
 
-    from rosejax.refine import RefineParams, refine_global
-    from rosejax.slam import StepParams
-    from rosejax.state import add_gaussians, empty_pool
+    from rosejax.backend.refine import RefineParams, refine_global
+    from rosejax.core.step import StepParams
+    from rosejax.core.state import add_gaussians, empty_pool
 
     cam, truth, views = _two_view_scene()
     noisy = eqx.tree_at(lambda g: g.colors, truth, jnp.clip(truth.colors + 0.3 * jnp.sign(0.5 - truth.colors), 0, 1))
@@ -94,9 +72,9 @@ def test_global_refinement_fits_the_keyframes_and_zero_iterations_change_nothing
 def test_the_refinement_depth_weight_overrides_the_mapping_one():
     """RefineParams.w_depth: 0 fits as if the views had no depth; None uses step.w_depth, and a
     wrong depth (twice the truth) then pulls the map away from the 0-weight fit."""
-    from rosejax.refine import RefineParams, refine_global
-    from rosejax.slam import StepParams
-    from rosejax.state import add_gaussians, empty_pool
+    from rosejax.backend.refine import RefineParams, refine_global
+    from rosejax.core.step import StepParams
+    from rosejax.core.state import add_gaussians, empty_pool
 
     cam, truth, views = _two_view_scene()
     wrong = views.__class__(views.rgb, 2.0 * views.depth, views.confidence, views.static, views.w2c)
@@ -114,7 +92,7 @@ def test_the_refinement_depth_weight_overrides_the_mapping_one():
 
 
 def test_refinement_frames_keep_every_keyframe_and_thin_the_others_evenly():
-    from rosejax.pipeline import refine_frames
+    from rosejax.pipeline.driver import refine_frames
 
     kf = [0, 7, 12, 40]
     tracked = list(range(50))
@@ -133,10 +111,10 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
     refinement with the opacity reset the blob is far weaker than after the same refinement
     without it, the unseen Gaussian is removed, the scene's Gaussians stay, and the views are
     fitted better than before; 0 iterations change nothing."""
-    from rosejax.refine import RefineParams, refine_global
-    from rosejax.slam import StepParams
-    from rosejax.state import add_gaussians, empty_pool
-    from rosejax.types import Gaussians
+    from rosejax.backend.refine import RefineParams, refine_global
+    from rosejax.core.step import StepParams
+    from rosejax.core.state import add_gaussians, empty_pool
+    from rosejax.core.types import Gaussians
 
     cam, truth, views = _two_view_scene()
     z = float(np.median(np.asarray(truth.means[:, 2])))
@@ -169,7 +147,7 @@ def test_the_opacity_reset_weakens_a_floater_and_removes_what_no_view_sees():
 
 
 def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
-    from rosejax.mapping import depth_is_off, seed_from_depth
+    from rosejax.backend.reseed import depth_is_off, seed_from_depth
 
     def seed_where_depth_is_off(rgb, depth, map_depth, static, c2w, K, tol, stride, fdim, features=None):
         off = depth_is_off(depth, map_depth, static, tol)  # as the pipeline's wide reseed does
@@ -206,7 +184,7 @@ def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
 
 
 def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
-    from rosejax.mapping import in_free_space, in_free_space_reference
+    from rosejax.backend.carving import in_free_space, in_free_space_reference
 
     h, w = 24, 32
     K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
@@ -239,7 +217,7 @@ def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
 def test_seen_through_carves_both_ways_and_matches_its_reference():
     """Online carving: the new keyframe removes the other keyframes' Gaussians it sees through, the
     earlier keyframes remove the new keyframe's; nothing of the new keyframe's own surface goes."""
-    from rosejax.mapping import seen_through, seen_through_reference
+    from rosejax.backend.carving import seen_through, seen_through_reference
 
     h, w = 24, 32
     K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
@@ -274,7 +252,7 @@ def test_seen_through_carves_both_ways_and_matches_its_reference():
 
 
 def test_carving_depth_keeps_confident_pixels_and_backs_off_at_depth_edges():
-    from rosejax.mapping import carving_depth
+    from rosejax.backend.carving import carving_depth
 
     d = np.full((20, 20), 4.0, np.float32)
     d[:, :10] = 1.0  # a near object on the left

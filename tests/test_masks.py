@@ -1,4 +1,4 @@
-"""Motion masks (rosejax.masks, paper Eq. 4-7): kernels against slow references, known answers,
+"""Motion masks (rosejax.frontend.masks, paper Eq. 4-7): kernels against slow references, known answers,
 and the masker on a small synthetic scene with a mover and a long-term mover."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rosejax import masks
+from rosejax.frontend import masks
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
 
@@ -608,10 +608,10 @@ def test_remask_with_a_static_map_finds_the_walker():
     """The offline mask round: against a map of the static room (seeded from the true depth off
     the walker) at the true poses, the recomputed masks cover the walker and little else."""
     from rosejax.data.synthetic import generate
-    from rosejax.mapping import seed_from_depth
-    from rosejax.pipeline import remask_with_map
-    from rosejax.state import add_gaussians, empty_pool
-    from rosejax.types import Camera
+    from rosejax.backend.reseed import seed_from_depth
+    from rosejax.pipeline.driver import remask_with_map
+    from rosejax.core.state import add_gaussians, empty_pool
+    from rosejax.core.types import Camera
 
     n = 18
     seq = generate("walker", frames=n, size=(128, 96))

@@ -7,7 +7,7 @@ import trimesh
 from rosejax.data.synthetic import generate
 from rosejax.errors import InputError
 from rosejax.eval import recon_metrics
-from rosejax.mesh import tsdf_fusion
+from rosejax.backend.mesh import tsdf_fusion
 
 
 def test_fused_mesh_matches_the_room():

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import rosejax.render as R
+import rosejax.raster as R
 from rosejax import Gaussians
-from rosejax.render import native, rasterize
-from rosejax.render.project import footprint_extent, project
-from rosejax.render.rasterize import TileBins, composite, tile_grid
-from rosejax.render.reference import render_reference
+from rosejax.raster import native, rasterize
+from rosejax.raster.project import footprint_extent, project
+from rosejax.raster.rasterize import TileBins, composite, tile_grid
+from rosejax.raster.reference import render_reference
 from tests.helpers import random_gaussians, small_camera, tilted_pose
 
 pytestmark = [
@@ -329,7 +329,7 @@ def test_deterministic_across_runs_threads_and_isas():
 
 
 def test_env_var_turns_it_off():
-    code = ("from rosejax.render import native; import sys; "
+    code = ("from rosejax.raster import native; import sys; "
             "sys.exit(0 if not native.available() and 'ROSEJAX_NATIVE' in native.info()['reason'] else 1)")
     env = dict(os.environ, ROSEJAX_NATIVE="0", JAX_PLATFORMS="cpu")
     assert subprocess.run([sys.executable, "-c", code], env=env, timeout=120).returncode == 0

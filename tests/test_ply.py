@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from rosejax.constants import SH_C0
+from rosejax.core.constants import SH_C0
 from rosejax.errors import InputError
-from rosejax.ply import read_gaussians_ply, write_gaussians_ply
+from rosejax.io.ply import read_gaussians_ply, write_gaussians_ply
 from tests.helpers import random_gaussians
 
 FIELDS = "x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3".split()

@@ -8,8 +8,8 @@ import pytest
 
 from rosejax import Camera, Gaussians
 from rosejax.errors import InputError
-from rosejax.render import native, render, render_with_capacity, required_capacity
-from rosejax.render.reference import render_reference
+from rosejax.raster import native, render, render_with_capacity, required_capacity
+from rosejax.raster.reference import render_reference
 from tests.helpers import random_gaussians, small_camera, tilted_pose
 
 TOL = 1e-4  # the issue allows 1e-3 per pixel; the renderers agree far more closely
@@ -206,8 +206,8 @@ def test_small_scene_matches_reference_eagerly():
 @pytest.mark.compiled
 def test_host_and_xla_binning_agree():
     """The numpy binning used on the CPU and the XLA binning used elsewhere give identical lists."""
-    from rosejax.render.project import footprint_extent, project
-    from rosejax.render.rasterize import bin_gaussians_host, bin_gaussians_xla
+    from rosejax.raster.project import footprint_extent, project
+    from rosejax.raster.rasterize import bin_gaussians_host, bin_gaussians_xla
 
     g, cam = random_gaussians(300, seed=12, scale=(0.01, 0.3)), small_camera(70, 45)
     p = project(g, tilted_pose(), cam)
@@ -229,7 +229,7 @@ def _bins_equal(a, b, what):
 
 
 def _three_binnings(means2d, depths, ext, visible, w, h, cap):
-    from rosejax.render.rasterize import bin_gaussians_host, bin_gaussians_xla
+    from rosejax.raster.rasterize import bin_gaussians_host, bin_gaussians_xla
 
     args = (means2d, depths, ext, visible)
     return tuple(jax.jit(lambda *a, f=f: f(*a, w, h, cap))(*args)
@@ -244,7 +244,7 @@ needs_native = pytest.mark.skipif(not native.available(), reason=f"native librar
 def test_native_binning_matches_numpy_and_xla():
     """The C binning gives the numpy and XLA binnings' lists exactly, overflowing buffers included
     (the same front-most slots are kept)."""
-    from rosejax.render.project import footprint_extent, project
+    from rosejax.raster.project import footprint_extent, project
 
     g, cam = random_gaussians(300, seed=12, scale=(0.01, 0.3)), small_camera(70, 45)
     p = project(g, tilted_pose(), cam)
@@ -282,7 +282,7 @@ def test_native_binning_ties_and_special_depths():
 @needs_native
 def test_native_binning_thread_count_and_render_path(monkeypatch):
     """Same lists on 1, 2 and 3 threads (the per-thread counting sort), and render uses it."""
-    from rosejax.render.rasterize import _bin_numpy
+    from rosejax.raster.rasterize import _bin_numpy
 
     r = np.random.default_rng(4)
     n, ntx, nty = 500, 9, 7

@@ -8,18 +8,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rosejax import frontend
+from rosejax.frontend import depth as frontend
 from rosejax.data.synthetic import generate
-from rosejax.geometry import flow as flowmod
-from rosejax.state import empty_pool, in_frustum
-from rosejax.types import Camera
+from rosejax.frontend import flow as flowmod
+from rosejax.core.state import empty_pool, in_frustum
+from rosejax.core.types import Camera
 
 
 def _exact_flow(depth0, K, T_10, size):
     """Exact flow 0 -> 1 of a depth map under the motion T_10 (camera 0 -> camera 1)."""
     h, w = depth0.shape
     grid = flowmod.pixel_grid(h, w)
-    X = frontend._lift_dense(depth0, grid, K)
+    X = frontend.lift_dense(depth0, grid, K)
     P = X @ T_10[:3, :3].T + T_10[:3, 3]
     uv = P[..., :2] / P[..., 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
     return (uv - grid).astype(np.float32)
@@ -180,13 +180,13 @@ def test_in_frustum_hides_far_off_axis_centres():
 
 
 def test_move_anchored_moves_only_its_keyframes_gaussians():
-    from rosejax.pipeline import move_anchored
-    from rosejax.state import _insert
+    from rosejax.pipeline.driver import move_anchored
+    from rosejax.core.state import insert_gaussians
     from tests.helpers import random_gaussians
 
     pool = empty_pool(8, 1)
-    pool = _insert(pool, random_gaussians(3, d=1), jnp.int32(3), 5)
-    pool = _insert(pool, random_gaussians(2, seed=1, d=1), jnp.int32(2), 9)
+    pool = insert_gaussians(pool, random_gaussians(3, d=1), jnp.int32(3), 5)
+    pool = insert_gaussians(pool, random_gaussians(2, seed=1, d=1), jnp.int32(2), 9)
     T = np.eye(4)
     T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
     T[:3, 3] = [1.0, 2.0, 3.0]
@@ -205,7 +205,7 @@ def test_move_anchored_moves_only_its_keyframes_gaussians():
 
 
 def test_bundle_adjustment_recovers_perturbed_poses(room):
-    from rosejax.geometry.twoview import Star, bundle_adjust_poses
+    from rosejax.init.twoview import Star, bundle_adjust_poses
 
     # stars from exact projections of the room's depth: keyframes 0, 3, 6, 9
     frames = [0, 3, 6, 9]
@@ -258,7 +258,7 @@ SMALL = ["data.size=[128,96]", "mapping.iters=10", "mapping.init_iters=40", "ref
 @pytest.mark.compiled
 def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path):
     from rosejax.io import read_calibration, read_tum_trajectory
-    from rosejax.ply import read_gaussians_ply
+    from rosejax.io.ply import read_gaussians_ply
     from rosejax.run import main
 
     out = tmp_path / "run"
@@ -290,7 +290,7 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     n_kf = sum(1 for line in (out / "keyframes.txt").read_text().splitlines() if not line.startswith("#"))
     assert len(list((out / "semantics").glob("*.png"))) == n_kf
     # the render command: keyframes only, input resolution, named after the input frames
-    from rosejax.render.__main__ import main as render_main
+    from rosejax.raster.__main__ import main as render_main
 
     rdir = tmp_path / "renders"
     assert render_main([str(out), "--out", str(rdir), "--frames", "keyframes"]) == 0
@@ -346,7 +346,7 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
 
 
 def test_render_command_names_a_missing_run(tmp_path, capsys):
-    from rosejax.render.__main__ import main as render_main
+    from rosejax.raster.__main__ import main as render_main
 
     assert render_main([str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "gaussians.ply" in capsys.readouterr().err
@@ -360,9 +360,9 @@ def test_slam_step_scans_and_is_deterministic():
     import jax
 
     from rosejax.config import defaults
-    from rosejax.pipeline import _inputs, step_params
-    from rosejax.slam import max_spawn, slam_step
-    from rosejax.state import init_state
+    from rosejax.pipeline.driver import _inputs, step_params
+    from rosejax.core.step import max_spawn, slam_step
+    from rosejax.core.state import init_state
 
     seq = generate("static", frames=3, size=(32, 24))
     cam = seq.camera()
@@ -391,7 +391,7 @@ def test_slam_step_scans_and_is_deterministic():
 
 
 def test_grid_index_addresses_the_grid_observations(room):
-    from rosejax.geometry.twoview import grid_index, grid_observations
+    from rosejax.init.twoview import grid_index, grid_observations
     from rosejax.geometry.epipolar import sample_correspondences
 
     fl, _ = _flow_result(room, 0, 3)

@@ -1,8 +1,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from rosejax.render import render
-from rosejax.state import (add_gaussians, empty_pool, empty_ring, push_keyframe, remove_gaussians, ring_order,
+from rosejax.raster import render
+from rosejax.core.state import (add_gaussians, empty_pool, empty_ring, push_keyframe, remove_gaussians, ring_order,
                            without_features)
 from tests.helpers import random_gaussians, small_camera
 

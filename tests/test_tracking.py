@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from rosejax.data.synthetic import generate
-from rosejax.mapping import fit, seed_from_depth
+from rosejax.backend.reseed import seed_from_depth
+from tests.helpers import fit_map
 from rosejax.errors import InputError
-from rosejax.tracking import TrackingConfig, track
+from rosejax.core.tracking import TrackingConfig, track
 
 
 def _pose_error(w2c_a, w2c_b):
@@ -24,7 +25,7 @@ def test_tracking_recovers_the_pose_of_a_new_frame():
     g = seed_from_depth(s.rgb[keys], s.depth[keys], s.masks[keys], s.c2w[keys], s.K, 2)
     views = [(jnp.asarray(s.w2c[k], jnp.float32), jnp.asarray(s.rgb[k] / 255.0, jnp.float32),
               jnp.asarray(s.depth[k]), jnp.ones((90, 120))) for k in keys]
-    g = fit(g, views, cam, 60, lambda _: None)
+    g = fit_map(g, views, cam, 60)
     i, start = 6, 4  # track frame 6 from the pose of frame 4 (a constant-position guess)
     t0, r0 = _pose_error(s.w2c[start], s.w2c[i])
     assert t0 > 0.02 and r0 > 1.0  # the guess is ~3 cm and ~1.7 degrees off

@@ -155,8 +155,8 @@ class SyntheticSequence:
         return np.linalg.inv(self.c2w)
 
     def camera(self):
-        """The intrinsics as a :class:`rosejax.types.Camera`."""
-        from rosejax.types import Camera
+        """The intrinsics as a :class:`rosejax.core.types.Camera`."""
+        from rosejax.core.types import Camera
 
         K = self.K
         return Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], self.width, self.height)

@@ -83,7 +83,7 @@ class FeatureProvider(Protocol):
                  stem: str) -> Float[np.ndarray, "h w D"]: ...
 
 
-def _check_rgb(rgb: np.ndarray) -> np.ndarray:
+def check_rgb(rgb: np.ndarray) -> np.ndarray:
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 1:
         raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.dtype} {rgb.shape}")
@@ -255,7 +255,7 @@ class PlainProvider:
                     start_label=0, enforce_connectivity=True)
 
     def __call__(self, rgb, index: int = 0, stem: str = "") -> Float[np.ndarray, "h w 21"]:
-        rgb = _check_rgb(rgb)
+        rgb = check_rgb(rgb)
         chans, lab = self.pixel_channels(rgb)
         labels = self.superpixels(lab)
         flat = labels.ravel()

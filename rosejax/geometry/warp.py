@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from rosejax.constants import NEAR_PLANE
+from rosejax.core.constants import NEAR_PLANE
 
 #: points at or behind this camera-frame depth (same unit as the depth map) do not project:
 #: the rasterizer's near plane, so that a warp and a render agree on what is visible

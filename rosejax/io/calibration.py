@@ -35,7 +35,7 @@ JSON form (``*.json``, e.g. the SLAM's ``intrinsics.json``): one object with the
 
 Resolution changes keep pixel centres at integer coordinates: resizing by ``s`` maps a pixel
 centre ``u`` to ``(u + 0.5) s - 0.5``, so ``fx' = fx s`` and ``cx' = (cx + 0.5) s - 0.5``
-(the same rule as :meth:`rosejax.types.Camera.scaled`). Distortion coefficients act on
+(the same rule as :meth:`rosejax.core.types.Camera.scaled`). Distortion coefficients act on
 normalised coordinates and do not change with the resolution.
 """
 
@@ -109,8 +109,8 @@ class Calibration:
                        cy=(self.cy + 0.5) * sy - 0.5, width=int(width), height=int(height))
 
     def to_camera(self):
-        """A :class:`rosejax.types.Camera` (distortion dropped: undistort the images first)."""
-        from rosejax.types import Camera  # jax import only when a Camera is wanted
+        """A :class:`rosejax.core.types.Camera` (distortion dropped: undistort the images first)."""
+        from rosejax.core.types import Camera  # jax import only when a Camera is wanted
 
         return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 

@@ -36,15 +36,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from rosejax.geometry import epipolar
-from rosejax.geometry import flow as flowmod
-from rosejax.geometry.twoview import (
+from rosejax.frontend import flow as flowmod
+from rosejax.init.twoview import (
     ANGLE_REF_DEG,
     fundamental_from_pose,
     triangulate_flow,
     triangulate_inverse_flow,
 )
 from rosejax.geometry.warp import backproject
-from rosejax.lie import rotation_angle_deg
+from rosejax.core.lie import rotation_angle_deg
 
 #: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates)
 PNP_STRIDE: int = 4
@@ -272,7 +272,7 @@ def fuse_keyframe_depth(prev_depth: np.ndarray, prev_weight: np.ndarray, flow: f
     coords = grid + flow.flow_bw
     d_prev = flowmod.sample_bilinear(prev_depth.astype(np.float32), coords)
     w_prev = np.minimum(flowmod.sample_bilinear(prev_weight.astype(np.float32), coords), DEPTH_CARRY_CAP)
-    X = _lift_dense(d_prev, coords, K)
+    X = lift_dense(d_prev, coords, K)
     z_carry = X @ T_pn[2, :3] + T_pn[2, 3]
     carried = (d_prev > 0) & (z_carry > 0) & (bconf > 0)
     zc = np.where(carried, z_carry, 1.0)
@@ -305,7 +305,7 @@ def plausible_depth(depth: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, 
     return depth.astype(np.float32), weight.astype(np.float32)
 
 
-def _lift_dense(depth: np.ndarray, coords: np.ndarray, K: np.ndarray) -> np.ndarray:
+def lift_dense(depth: np.ndarray, coords: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W) depth at (H, W, 2) pixel coordinates -> (H, W, 3) camera points."""
     return np.stack([(coords[..., 0] - K[0, 2]) / K[0, 0] * depth,
                      (coords[..., 1] - K[1, 2]) / K[1, 1] * depth, depth], -1)

@@ -11,7 +11,7 @@ through ``jax.pure_callback`` (so it works under jit, grad, vmap and scan, on th
 references) with a C radix sort of the depths and a counting sort by tile; ``bin_auto`` picks
 it on the CPU when the library is built.
 
-The library is the optional extension module ``rosejax.render._rasterc`` built by setup.py;
+The library is the optional extension module ``rosejax.raster._rasterc`` built by setup.py;
 ``available()`` says whether it was built and loads, ``info()`` what it runs. Environment (read
 once): ``ROSEJAX_NATIVE=0`` turns it off; ``ROSEJAX_NATIVE_ISA=base|avx2`` caps the kernels
 (default: the best of baseline / AVX2+FMA / AVX-512 the CPU has); OpenMP threads over tiles,
@@ -29,12 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rosejax.constants import ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN
-from rosejax.render.rasterize import TileBins, bin_gaussians, bin_gaussians_xla, composite, tile_grid, tile_ranges
+from rosejax.core.constants import ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN
+from rosejax.raster.rasterize import TileBins, bin_gaussians, bin_gaussians_xla, composite, tile_grid, tile_ranges
 
 __all__ = ["available", "bin_auto", "bin_native", "composite_auto", "composite_native", "info", "set_isa"]
 
-_MODULE = "rosejax.render._rasterc"
+_MODULE = "rosejax.raster._rasterc"
 _ABI_VERSION = 2
 _ENABLED = os.environ.get("ROSEJAX_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
 

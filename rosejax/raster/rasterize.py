@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from rosejax.constants import (ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, PARALLEL_STREAMS, TILE_GROUP, TILE_SIZE,
+from rosejax.core.constants import (ALPHA_MAX, ALPHA_MIN, CHUNK_SIZE, PARALLEL_STREAMS, TILE_GROUP, TILE_SIZE,
                                TRANSMITTANCE_MIN)
 
 

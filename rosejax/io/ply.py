@@ -21,9 +21,9 @@ import tempfile
 import jax.numpy as jnp
 import numpy as np
 
-from rosejax.constants import SH_C0
+from rosejax.core.constants import SH_C0
 from rosejax.errors import InputError
-from rosejax.types import Gaussians
+from rosejax.core.types import Gaussians
 
 _BASE = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
          "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]

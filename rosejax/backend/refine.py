@@ -20,12 +20,12 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from rosejax.lie import se3_exp
-from rosejax.losses import weighted_l1
-from rosejax.render import render_with_capacity
-from rosejax.slam import StepParams
-from rosejax.state import GaussianPool, renderable, without_features
-from rosejax.types import Camera, Gaussians
+from rosejax.core.lie import se3_exp
+from rosejax.core.losses import weighted_l1
+from rosejax.raster import render_with_capacity
+from rosejax.core.step import StepParams
+from rosejax.core.state import GaussianPool, renderable, without_features
+from rosejax.core.types import Camera, Gaussians
 
 
 @dataclasses.dataclass(frozen=True)

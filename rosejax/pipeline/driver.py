@@ -1,5 +1,5 @@
 """The host loop of ``python -m rosejax.run``: I/O, initialisation, flow and keyframe decisions
-around the jitted :func:`rosejax.slam.slam_step`, the global refinement, and the outputs.
+around the jitted :func:`rosejax.core.step.slam_step`, the global refinement, and the outputs.
 
 Host-side (and why): reading and resizing frames (files); OpenCV DIS flow and RANSAC PnP (no
 JAX equivalent); the keyframe decision and the keyframe pseudo-depth (data-dependent control
@@ -31,21 +31,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rosejax import frontend
+from rosejax.frontend import depth as frontend
 from rosejax.errors import InputError
-from rosejax.geometry import flow as flowmod
-from rosejax.geometry import twoview
+from rosejax.frontend import flow as flowmod
+from rosejax.init import twoview
 from rosejax.io import Sequence, Trajectory, open_sequence
 from rosejax.features import PROVIDER_NAMES, encode_map, fit_sequence_autoencoder, make_provider
 from rosejax.io.images import read_depth
-from rosejax.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
-from rosejax.mapping import carving_depth, depth_is_off, in_free_space, seed_from_depth, seen_through
-from rosejax.refine import RefineParams, Views, refine_global
-from rosejax.render import capacity_for, render_with_capacity, required_capacity
-from rosejax.slam import StepInputs, StepParams, max_spawn, slam_step
-from rosejax.state import GaussianPool, add_gaussians, grow, init_state, without_features
-from rosejax.tracking import TrackingConfig, pyramid_targets
-from rosejax.types import Camera
+from rosejax.frontend.masks import MaskConfig, MotionMasker, anchored_in_mask, validate_mask_config
+from rosejax.backend.carving import carving_depth, in_free_space, seen_through
+from rosejax.backend.reseed import depth_is_off, seed_from_depth
+from rosejax.backend.refine import RefineParams, Views, refine_global
+from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+from rosejax.core.step import StepInputs, StepParams, max_spawn, slam_step
+from rosejax.core.state import GaussianPool, add_gaussians, grow, init_state, without_features
+from rosejax.core.tracking import TrackingConfig, pyramid_targets
+from rosejax.core.types import Camera
 
 #: the keyframe flow threshold and other pixel quantities of the config are given for a
 #: 320-pixel-wide image and scale with the working width
@@ -788,7 +789,7 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None) -> RunResult:
                     continue
                 pts, z, good = points[ref]
                 idx = twoview.grid_index(pts, w)
-                X = frontend._lift_dense(z, pts, K_ba)[good]
+                X = frontend.lift_dense(z, pts, K_ba)[good]
                 for f, obs, usable in views:
                     sel = usable[idx[good]]
                     g = frontend.pnp_points(X[sel], obs[idx[good]][sel].astype(np.float64), K_ba, rel[f])

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from rosejax.constants import NEAR_PLANE
-from rosejax.types import Camera, Gaussians
+from rosejax.core.constants import NEAR_PLANE
+from rosejax.core.types import Camera, Gaussians
 
 #: Gaussians are rendered when their centre is within this multiple of the half field of view
 FRUSTUM_MARGIN: float = 1.3
@@ -97,7 +97,7 @@ def grow(pool: GaussianPool, min_capacity: int) -> GaussianPool:
 
 
 @jax.jit
-def _insert(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""], anchor=-1) -> GaussianPool:
+def insert_gaussians(pool: GaussianPool, new: Gaussians, n_new: Int[Array, ""], anchor=-1) -> GaussianPool:
     """Write the first ``n_new`` rows of ``new`` into the first free slots (stable order)."""
     free_rank = jnp.cumsum(~pool.active) - 1  # rank of each free slot
     src = jnp.where(~pool.active & (free_rank < n_new), free_rank, -1)  # row of `new` per slot
@@ -119,7 +119,7 @@ def add_gaussians(pool: GaussianPool, new: Gaussians, anchor: int = -1) -> Gauss
     # pad `new` to a power of two so that insertion compiles for few distinct shapes
     pad = 1 << (n_new - 1).bit_length()
     padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.zeros((pad - n_new,) + x.shape[1:], x.dtype)]), new)
-    return _insert(pool, padded, jnp.int32(n_new), jnp.int32(anchor))
+    return insert_gaussians(pool, padded, jnp.int32(n_new), jnp.int32(anchor))
 
 
 def remove_gaussians(pool: GaussianPool, remove: Bool[Array, " M"]) -> GaussianPool:

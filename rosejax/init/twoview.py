@@ -60,7 +60,8 @@ import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float
 
 from rosejax.errors import InputError
-from rosejax.geometry import epipolar, flow as flowmod
+from rosejax.geometry import epipolar
+from rosejax.frontend import flow as flowmod
 from rosejax.geometry.warp import apply3, backproject, pixel_grid
 
 # --- focal search ----------------------------------------------------------------------------

@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rosejax import constants as C
-from rosejax.types import Camera, Gaussians
+from rosejax.core import constants as C
+from rosejax.core.types import Camera, Gaussians
 
 
 def _rotation(q):

@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from rosejax.constants import ALPHA_MIN, DILATION_2D, NEAR_PLANE
-from rosejax.types import Camera, Gaussians
+from rosejax.core.constants import ALPHA_MIN, DILATION_2D, NEAR_PLANE
+from rosejax.core.types import Camera, Gaussians
 
 
 def quat_to_rotmat(quats: Float[Array, "N 4"]) -> Float[Array, "N 3 3"]:

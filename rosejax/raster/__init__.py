@@ -15,10 +15,10 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.errors import InputError
-from rosejax.render.project import footprint_extent, project
-from rosejax.render import native
-from rosejax.render.rasterize import count_intersections
-from rosejax.types import Camera, Gaussians
+from rosejax.raster.project import footprint_extent, project
+from rosejax.raster import native
+from rosejax.raster.rasterize import count_intersections
+from rosejax.core.types import Camera, Gaussians
 
 
 class RenderOutput(eqx.Module):
@@ -152,7 +152,7 @@ def render(
     if capacity is None:
         if _is_traced(gaussians, world_to_camera, camera):
             raise InputError(
-                "render() inside jit needs a static capacity=...; use rosejax.render.render_with_capacity "
+                "render() inside jit needs a static capacity=...; use rosejax.raster.render_with_capacity "
                 "with capacity_for(required_capacity(...)) computed outside"
             )
         capacity = capacity_for(int(required_capacity(gaussians, world_to_camera, camera)))

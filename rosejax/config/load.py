@@ -1,6 +1,6 @@
 """YAML configuration: package defaults, ``inherit_from`` chains, ``--set key=value`` overrides.
 
-Every key a user writes must exist in the defaults (``rosejax/configs/default.yaml``) and keep
+Every key a user writes must exist in the defaults (``rosejax/config/default.yaml``) and keep
 its type, so that a typo or a wrong value is an error naming the file and key instead of a
 silently ignored setting. The resolved configuration is what a run saves as ``config.yaml``.
 """
@@ -39,7 +39,7 @@ def _read_yaml(path: Path) -> dict:
 
 
 def defaults() -> dict:
-    return yaml.safe_load(resources.files("rosejax.configs").joinpath(DEFAULTS).read_text())
+    return yaml.safe_load(resources.files("rosejax.config").joinpath(DEFAULTS).read_text())
 
 
 def _load_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict]]:

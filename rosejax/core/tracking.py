@@ -21,11 +21,11 @@ import optax
 from jaxtyping import Array, Float
 
 from rosejax.errors import InputError
-from rosejax.lie import se3_exp
-from rosejax.losses import tracking_loss
-from rosejax.render import capacity_for, render_with_capacity, required_capacity
-from rosejax.state import without_features
-from rosejax.types import Camera, Gaussians
+from rosejax.core.lie import se3_exp
+from rosejax.core.losses import tracking_loss
+from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+from rosejax.core.state import without_features
+from rosejax.core.types import Camera, Gaussians
 
 
 @dataclasses.dataclass(frozen=True)

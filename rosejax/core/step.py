@@ -3,13 +3,13 @@ refine the map.
 
     state, out = slam_step(state, inputs, params)
 
-``state`` is a :class:`rosejax.state.SlamState` (immutable pytree of fixed shapes), ``inputs`` a
+``state`` is a :class:`rosejax.core.state.SlamState` (immutable pytree of fixed shapes), ``inputs`` a
 :class:`StepInputs` of arrays, ``params`` a hashable :class:`StepParams` (static: it fixes
 iteration counts, buffer sizes and which loss terms exist). The signature fits ``jax.lax.scan``
 over stacked inputs (``functools.partial(slam_step, params=params)``). Everything data-dependent
 that has no JAX equivalent — optical flow, RANSAC PnP, the keyframe decision, the keyframe
 pseudo-depth, the semantic encoder, growing the Gaussian capacity — is host-side
-(``rosejax.frontend``, ``rosejax.pipeline``) and enters as arrays.
+(``rosejax.frontend.depth``, ``rosejax.pipeline.driver``) and enters as arrays.
 
 Inside the step:
   1. tracking (paper Eq. 14): Adam on the pose twist and an affine exposure, coarse to fine
@@ -22,7 +22,7 @@ Inside the step:
          feature of its seed pixel,
        - (``occlusion_aware``) move the keyframe's motion-mask pixels, at the depth of the
          background the map shows behind them, into every other ring keyframe
-         (:mod:`rosejax.keyframes`) and OR the landing pixels that are static there into the
+         (:mod:`rosejax.core.keyframes`) and OR the landing pixels that are static there into the
          ring's occlusion buffer (``out.n_occluded`` counts the new ones);
      then ``map_iters`` Adam iterations on every Gaussian field, each on one ring keyframe k:
      the newest with probability newest_fraction, else a filled slot drawn in proportion to
@@ -57,26 +57,26 @@ import optax
 from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.geometry.warp import backproject
-from rosejax.keyframes import (
+from rosejax.core.keyframes import (
     background_depth,
     occlusion_transfer,
     previous_slot,
     slot_weights,
 )
-from rosejax.losses import occlusion_loss, semantic_consistency_loss, weighted_l1
-from rosejax.mapping import SEED_OPACITY_LOGIT, SEED_SIZE_FACTOR
-from rosejax.render import render_with_capacity
-from rosejax.state import (
+from rosejax.core.losses import occlusion_loss, semantic_consistency_loss, weighted_l1
+from rosejax.backend.reseed import SEED_OPACITY_LOGIT, SEED_SIZE_FACTOR
+from rosejax.raster import render_with_capacity
+from rosejax.core.state import (
     GaussianPool,
     KeyframeRing,
     SlamState,
-    _insert,
+    insert_gaussians,
     push_keyframe,
     renderable,
     without_features,
 )
-from rosejax.tracking import Targets, TrackingConfig, track_level
-from rosejax.types import Camera, Gaussians
+from rosejax.core.tracking import Targets, TrackingConfig, track_level
+from rosejax.core.types import Camera, Gaussians
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,7 +229,7 @@ def spawn(pool: GaussianPool, camera: Camera, w2c, rgb, depth, confidence, stati
     order = jnp.argsort(~valid, stable=True)  # spawned candidates first (insertion takes a prefix)
     cand = jax.tree_util.tree_map(lambda x: x[order], cand)
     n_new = jnp.sum(valid).astype(jnp.int32)
-    return _insert(pool, cand, n_new, anchor), n_new, out.overflow
+    return insert_gaussians(pool, cand, n_new, anchor), n_new, out.overflow
 
 
 class _View(eqx.Module):
@@ -289,7 +289,7 @@ def _optimizer(params: StepParams) -> optax.GradientTransformation:
 
 def map_iterations(pool: GaussianPool, ring: KeyframeRing, camera: Camera, n_iters, key, params: StepParams):
     """``n_iters`` Adam steps over ring keyframes: the newest with probability newest_fraction,
-    else a filled slot drawn by :func:`rosejax.keyframes.slot_weights` (occ_gain 0 or
+    else a filled slot drawn by :func:`rosejax.core.keyframes.slot_weights` (occ_gain 0 or
     occlusion_aware off: uniform). Returns (pool, last loss, overflow)."""
     opt = _optimizer(params)
     newest = (ring.head - 1) % ring.size
@@ -319,7 +319,7 @@ def update_occlusion(ring: KeyframeRing, camera: Camera, slot_t, mask_t, w2c_t, 
                      pseudo_depth, params: StepParams) -> tuple[KeyframeRing, Int[Array, ""]]:
     """OR into the ring's occlusion buffer the pixels of every other filled slot that show what
     keyframe t (in ``slot_t``) hides behind its motion mask ``mask_t`` (see
-    :mod:`rosejax.keyframes`). Returns (ring, number of newly marked pixels)."""
+    :mod:`rosejax.core.keyframes`). Returns (ring, number of newly marked pixels)."""
     bg = background_depth(render_depth, render_alpha, pseudo_depth, (~mask_t).astype(jnp.float32),
                           params.occ_min_alpha)
     targets = (ring.frame_ids >= 0) & (jnp.arange(ring.size) != slot_t)

@@ -61,7 +61,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
-from rosejax.geometry import flow as flowmod
+from rosejax.frontend import flow as flowmod
 from rosejax.geometry.warp import apply3, centre_pixels, overlap_ratio, pixel_grid, transfer_pixels
 
 #: pixel quantities below are for a 320-pixel-wide image and scale with the working width
@@ -239,7 +239,7 @@ class MaskConfig:
     #: frame even one frame back, 'medium' by 0.1-0.2 px; see flow_chain)
     flow_preset: str = "medium"
     #: the local window's flows I_t -> I_{t-k}, k > 1, chained from the flow I_t -> I_{t-1} and
-    #: I_{t-1}'s flow to I_{t-k} (:func:`rosejax.geometry.flow.chain_flows`) instead of computed
+    #: I_{t-1}'s flow to I_{t-k} (:func:`rosejax.frontend.flow.chain_flows`) instead of computed
     #: directly: a direct flow over k frames aliases on periodic texture that moves about a period
     #: in between. Its links' errors are shared by the older references, which min_votes counts as
     #: independent: on the ideal-map walker of tests/test_masks.py, online settings, more false

@@ -1,6 +1,6 @@
 """Render a run's final map at the estimated pose of its frames.
 
-    python -m rosejax.render RUN_DIR --out DIR [--frames all|keyframes] [--size WxH]
+    python -m rosejax.raster RUN_DIR --out DIR [--frames all|keyframes] [--size WxH]
 
 Reads RUN_DIR/gaussians.ply, intrinsics.json, trajectory.txt and frames.txt (keyframes.txt for
 ``--frames keyframes``), as written by ``python -m rosejax.run``. Writes DIR/<stem>.png (colour,
@@ -59,9 +59,9 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
     import jax.numpy as jnp
 
     from rosejax.io import read_calibration, read_tum_trajectory
-    from rosejax.ply import read_gaussians_ply
-    from rosejax.render import capacity_for, render_with_capacity, required_capacity
-    from rosejax.state import GaussianPool
+    from rosejax.io.ply import read_gaussians_ply
+    from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+    from rosejax.core.state import GaussianPool
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -109,7 +109,7 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
 
 @cli_main
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rosejax.render", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m rosejax.raster", description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", help="output folder of python -m rosejax.run")
     ap.add_argument("--out", required=True, help="folder for the renders")
     ap.add_argument("--frames", choices=("all", "keyframes"), default="all")

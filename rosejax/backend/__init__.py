@@ -1,0 +1,1 @@
+"""The back end: bundle adjustment, frame filling, refinement, reseeding, carving, mask rounds, mesh."""

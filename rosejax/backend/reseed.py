@@ -1,0 +1,58 @@
+"""Seeding Gaussians on a depth map (the wide-baseline reseed before the final fit, and the tests'
+map builders): one isotropic Gaussian per pixel block on the surface, and the test of where
+the map's surface is off a new depth."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.core.types import Gaussians
+from rosejax.geometry.warp import backproject
+
+#: seeded Gaussians start with this opacity logit (sigmoid(2) = 0.88)
+SEED_OPACITY_LOGIT: float = 2.0
+#: a seeded Gaussian's radius relative to the footprint of its pixel block
+SEED_SIZE_FACTOR: float = 0.6
+
+
+def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int = 1,
+                    features=None) -> Gaussians:
+    """One isotropic Gaussian per stride x stride block of valid pixels, on the depth surface.
+
+    rgb (T, H, W, 3) uint8; depth (T, H, W) metres; invalid (T, H, W) bool (e.g. the motion
+    mask: no Gaussian is spawned there); c2w (T, 4, 4); K (3, 3). features (T, H, W, feature_dim)
+    or None: the Gaussians' semantic features start at their pixel's (else at 0, for a fit that
+    has the feature term to bring them there).
+    """
+    pts, cols, sizes, feats = [], [], [], []
+    for i, (img, dep, bad, pose) in enumerate(zip(rgb, depth, invalid, c2w)):
+        v, u = np.mgrid[stride // 2 : img.shape[0] : stride, stride // 2 : img.shape[1] : stride]
+        keep = ~bad[v, u] & (dep[v, u] > 0) & np.isfinite(dep[v, u])
+        u, v = u[keep], v[keep]
+        z = dep[v, u]
+        cam = np.asarray(backproject(np.stack([u, v], -1).astype(np.float32), z, K))
+        pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
+        cols.append(img[v, u] / 255.0)
+        sizes.append(z / K[0, 0] * stride * SEED_SIZE_FACTOR)
+        feats.append(np.zeros((len(z), feature_dim)) if features is None else features[i][v, u])
+    pts, cols, sizes, feats = map(np.concatenate, (pts, cols, sizes, feats))
+    n = len(pts)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return Gaussians(
+        means=f32(pts),
+        log_scales=f32(np.repeat(np.log(sizes)[:, None], 3, 1)),
+        quats=f32(np.tile([1.0, 0, 0, 0], (n, 1))),
+        opacity_logits=f32(np.full(n, SEED_OPACITY_LOGIT)),
+        colors=f32(cols),
+        features=f32(feats),
+    )
+
+
+def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
+    """(H, W) bool: static pixels (``static`` (H, W) bool) where the map's surface ``map_depth``
+    (H, W; 0: the map is transparent) is further than ``tolerance`` (relative, in log depth) from
+    ``depth`` (H, W; 0: none)."""
+    tol = np.log1p(tolerance)
+    return ((depth > 0) & (map_depth > 0) & static
+            & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))

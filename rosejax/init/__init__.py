@@ -1,0 +1,1 @@
+"""Start-up: self-calibration and the two-view initialisation."""

@@ -1,0 +1,1 @@
+"""The driver of ``python -m rosejax.run``: stages over explicit state, and the outputs."""
