@@ -27,3 +27,8 @@ PARALLEL_STREAMS: int = 2
 # --- PLY / spherical harmonics --------------------------------------------------------------
 #: degree-0 real spherical-harmonics constant, 1 / (2 sqrt(pi)); color = SH_C0 * f_dc + 0.5
 SH_C0: float = 0.28209479177387814
+
+# --- pixel quantities -----------------------------------------------------------------------
+#: every pixel-sized setting (flow thresholds, blur radii, grid steps) is given for an image this
+#: many pixels wide and scales with the working width: one reference for the whole package
+REFERENCE_WIDTH: int = 320
