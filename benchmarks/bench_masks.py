@@ -12,7 +12,7 @@ K-th frame becomes a long-term keyframe candidate. key=value pairs override Mask
 Prints mean / pooled IoU, precision, recall and the median mask milliseconds per frame.
 
 ``--render``: the mask step as the pipeline runs it. The map (RUN_DIR/gaussians.ply) is rendered
-at each pose for its depth and colour (``rosejax.pipeline.driver._map_views``, at masks.map_scale of the
+at each pose for its depth and colour (``rosejax.backend.views.map_views``, at masks.map_scale of the
 working size: override it as ``map_scale=1``), and the time per frame
 includes the render; the render alone is reported too. RENDER_DIR is not read then.
 """
@@ -88,7 +88,7 @@ def _report(masker, seq, n, ms, kw, label=""):
 def _with_render(args, cfg, seq, clean, traj, cts, K, size) -> int:
     import jax.numpy as jnp
 
-    from rosejax.pipeline.driver import _map_views, mask_camera
+    from rosejax.backend.views import map_views as _map_views, mask_camera
     from rosejax.io.ply import read_gaussians_ply
     from rosejax.core.state import GaussianPool
     from rosejax.core.types import Camera

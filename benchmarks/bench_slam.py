@@ -32,7 +32,7 @@ def bench(path: Path, overrides: list[str]) -> dict:
     from rosejax.eval import compute_ate
     from rosejax.io import open_sequence
     from rosejax.pipeline.driver import run_slam
-    from rosejax.run import calibration_arg
+    from rosejax.pipeline.context import calibration_arg
 
     cfg = load_config(None, overrides)
     d = cfg["data"]

@@ -34,11 +34,6 @@ MESH_MAX_DEPTH = 4.0
 MESH_RETRIES = 4
 
 
-def calibration_arg(value: str):
-    """data.calibration -> open_sequence's argument ('none': ignore any calibration file)."""
-    return None if value == "none" else value
-
-
 def _progress_bar(enabled: bool):
     if not enabled:
         return None, lambda: None
@@ -177,12 +172,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="output folder (default runs/<sequence name>)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--record", metavar="DIR", help="save each back-end stage's input state in DIR (python -m "
+                    "rosejax.replay DIR/<stage>.pkl reruns one)")
     args = ap.parse_args(argv)
     if args.demo == bool(args.seq):
         raise InputError("expected a sequence folder or --demo (not both)")
     cfg = load_config(args.config, args.set)
-    from rosejax.io import open_sequence
-    from rosejax.pipeline.driver import run_slam, validate_config
+    from rosejax.config.validate import validate_config
+    from rosejax.pipeline.context import open_configured
+    from rosejax.pipeline.driver import run_slam
 
     validate_config(cfg)
     lines: list[str] = []
@@ -205,16 +203,14 @@ def main(argv=None) -> int:
             seq_dir = Path(args.seq)
             if not seq_dir.exists():
                 raise InputError(f"{seq_dir}: no such file or folder")
-        d = cfg["data"]
-        seq = open_sequence(seq_dir, fps=d["fps"], size=tuple(d["size"]) if d["size"] else None,
-                            max_diff=d["max_diff"], calibration=calibration_arg(d["calibration"]))
+        seq = open_configured(seq_dir, cfg)
         log(f"sequence {seq.name}: {len(seq)} frames, {seq.native_size[0]}x{seq.native_size[1]} "
             f"-> working {seq.size[0]}x{seq.size[1]}, format {seq.format}"
             + (", calibration given" if seq.calibration is not None else ", no calibration (self-calibrating)"))
         out = Path(args.out) if args.out else Path("runs") / seq.name
         update, close = _progress_bar(not args.quiet and sys.stderr.isatty())
         try:
-            result = run_slam(seq, cfg, log=log, progress=update)
+            result = run_slam(seq, cfg, log=log, progress=update, record=args.record)
         finally:
             close()
         metrics = write_outputs(result, cfg, out, lines)

@@ -277,7 +277,7 @@ def _scene(n_frames=3, size=(24, 18)):
 
 
 def _step_inputs(seq, i, params, static, feats, track):
-    from rosejax.pipeline.driver import _inputs
+    from rosejax.pipeline.online import step_inputs as _inputs
 
     h, w = seq.rgb[i].shape[:2]
     ones = np.ones((h, w), np.float32)
@@ -355,7 +355,7 @@ def test_mapping_loss_adds_l_sc_with_gradients_through_the_chosen_renders(two_vi
     view = _View(w2c_t, out_t.color, out_t.depth, ones, ones, out_t.features, jnp.zeros((21, 33)))
     active = jnp.ones(g.count, bool)
     g = eqx.tree_at(lambda x: x.features, g, g.features + 0.2 * jax.random.normal(jax.random.PRNGKey(1), g.features.shape))
-    base = StepParams(capacity=1 << 14, w_sem=0.0, sc_factor=1, occlusion_aware=False)
+    base = StepParams(capacity=1 << 14, w_sem=0.0, sc_factor=1, sc_prev_grad=True, occlusion_aware=False)
 
     def run(params, do_sc=True):
         (loss, ovf), grad = jax.value_and_grad(_mapping_loss, has_aux=True)(g, active, cam, view, w2c_j, ones,

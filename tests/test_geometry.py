@@ -9,10 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rosejax.backend import tracks
 from rosejax.errors import InputError
 from rosejax.frontend import flow
 from rosejax.geometry import epipolar, warp
-from rosejax.init import twoview
+from rosejax.init import focal, triangulate, twoview
 
 TEDDY = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_teddy"
 
@@ -174,7 +175,7 @@ def test_sampson_map_is_the_pointwise_distance_on_the_grid():
 def test_sampson_map_separates_static_and_moving_pixels():
     """Flow induced by camera motion has ~0 Sampson distance to the true F; a moving blob not."""
     h, w = 48, 64
-    K = twoview.intrinsics(60.0, w, h)
+    K = epipolar.intrinsics(60.0, w, h)
     T = rigid(rot([0.2, 1, 0], 4.0), [0.3, 0.05, 0.02])
     depth = smooth_depth(h, w)
     uv = jax.jit(warp.warp_depth, static_argnames="size_j")(
@@ -182,7 +183,7 @@ def test_sampson_map_separates_static_and_moving_pixels():
         jnp.asarray(T, jnp.float32), (w, h)).coords
     fl = np.asarray(uv) - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1)
     fl[10:20, 10:20] += (0.0, 3.0)  # an object moving down, off the epipolar lines
-    F = twoview.fundamental_from_pose(K, K, T[:3, :3], T[:3, 3])
+    F = epipolar.fundamental_from_pose(K, K, T[:3, :3], T[:3, 3])
     d = np.asarray(jax.jit(epipolar.sampson_map)(f32(F), f32(fl)))
     moving = np.zeros((h, w), bool)
     moving[10:20, 10:20] = True
@@ -191,7 +192,7 @@ def test_sampson_map_separates_static_and_moving_pixels():
 
 
 def test_ransac_fundamental_on_flow_is_deterministic():
-    K = twoview.intrinsics(300.0, 320, 240)
+    K = epipolar.intrinsics(300.0, 320, 240)
     T = rigid(rot([0.1, 1, 0.05], 5.0), [0.4, 0.05, 0.1])
     X = scene_points(400, seed=3)
     p0, _ = project(K, np.eye(4), X)
@@ -228,8 +229,8 @@ def test_warp_matches_reference():
 @pytest.mark.compiled
 def test_warp_round_trip_is_identity_on_visible_pixels():
     h, w = 48, 64
-    K_i = twoview.intrinsics(55.0, w, h)
-    K_j = twoview.intrinsics(50.0, w, h)
+    K_i = epipolar.intrinsics(55.0, w, h)
+    K_j = epipolar.intrinsics(50.0, w, h)
     T_ji = rigid(rot([0.3, 1, 0.1], 8.0), [0.25, -0.05, 0.1])
     depth = smooth_depth(h, w, seed=4)
     fwd = jax.jit(warp.warp_depth, static_argnames="size_j")(
@@ -248,7 +249,7 @@ def test_warp_round_trip_is_identity_on_visible_pixels():
 @pytest.mark.compiled
 def test_overlap_ratio_is_one_for_identical_views_and_drops_with_rotation():
     h, w = 48, 64
-    K = jnp.asarray(twoview.intrinsics(50.0, w, h), jnp.float32)
+    K = jnp.asarray(epipolar.intrinsics(50.0, w, h), jnp.float32)
     depth = jnp.asarray(smooth_depth(h, w, seed=5))
     overlap = jax.jit(warp.overlap_ratio, static_argnames="size_j")
     ratios = [float(overlap(depth, K, K, f32(rigid(rot([0, 1, 0], a), np.zeros(3))), (w, h)))
@@ -281,31 +282,31 @@ def synthetic_stars(K, width, height, noise_px=0.0, seed=0):
         obs = np.stack(obs)[:, keep]
         Fs = np.stack([epipolar.fit_fundamental(p_ref[keep], o, method=cv2.FM_8POINT)[0]
                        for o in obs])
-        return twoview.Star(ref, tuple(views), p_ref[keep], obs, np.ones(obs.shape[:2], bool), Fs)
+        return tracks.Star(ref, tuple(views), p_ref[keep], obs, np.ones(obs.shape[:2], bool), Fs)
 
     return [star(0, (2, 4, 6)), star(2, (4, 6))], poses
 
 
 def test_mendonca_cipolla_recovers_focal_from_exact_fundamentals():
     w, h = 640, 480
-    K = twoview.intrinsics(520.0, w, h)
-    Fs = [twoview.fundamental_from_pose(K, K, rot(ax, a), t) for ax, a, t in
+    K = epipolar.intrinsics(520.0, w, h)
+    Fs = [epipolar.fundamental_from_pose(K, K, rot(ax, a), t) for ax, a, t in
           [([0.1, 1, 0], 6.0, [0.5, 0.1, 0.2]), ([1, 0.2, 0], 4.0, [0.1, 0.4, 0.3]),
            ([0.3, 0.5, 0.1], 8.0, [0.3, -0.2, 0.5])]]
-    f, per_pair = twoview.focal_from_fundamentals(np.stack(Fs), w, h)
+    f, per_pair = focal.focal_from_fundamentals(np.stack(Fs), w, h)
     assert abs(f / 520.0 - 1) < 1e-3
     assert np.all(np.abs(per_pair / 520.0 - 1) < 0.015)  # grid resolution
-    cost = twoview.essential_cost(np.stack(Fs), np.array([520.0, 600.0]),
-                                  twoview.principal_point(w, h))
+    cost = focal.essential_cost(np.stack(Fs), np.array([520.0, 600.0]),
+                                  epipolar.principal_point(w, h))
     assert np.all(cost[:, 0] < 1e-6) and np.all(cost[:, 1] > 1e-3)
 
 
 @pytest.mark.compiled
 def test_bundle_adjustment_recovers_focal_from_synthetic_tracks():
     w, h = 640, 480
-    K = twoview.intrinsics(500.0, w, h)
+    K = epipolar.intrinsics(500.0, w, h)
     stars, poses = synthetic_stars(K, w, h, noise_px=0.2)
-    f, f_mc, _, ba = twoview.focal_from_stars(stars, w, h)
+    f, f_mc, _, ba = focal.focal_from_stars(stars, w, h)
     assert abs(f / 500.0 - 1) < 0.005, (f, f_mc)
     assert ba.n_components == 1 and ba.rms_px < 0.3  # the two stars share frames 2, 4, 6
     T = ba.relative_pose(0, 6)
@@ -317,7 +318,7 @@ def test_bundle_adjustment_recovers_focal_from_synthetic_tracks():
 
 def test_relative_pose_from_synthetic_correspondences():
     w, h = 640, 480
-    K = twoview.intrinsics(500.0, w, h)
+    K = epipolar.intrinsics(500.0, w, h)
     T_gt = rigid(rot([0.2, 1, 0.1], 7.0), [0.4, -0.05, 0.15])
     X = scene_points(500, seed=6)
     p0, _ = project(K, np.eye(4), X)
@@ -334,17 +335,17 @@ def test_relative_pose_from_synthetic_correspondences():
 @pytest.mark.compiled
 def test_dense_triangulation_recovers_depth_and_confidence():
     h, w = 48, 64
-    K = twoview.intrinsics(60.0, w, h)
+    K = epipolar.intrinsics(60.0, w, h)
     T = rigid(rot([0, 1, 0], 3.0), [0.3, 0.0, 0.05])
     depth = smooth_depth(h, w, seed=7)
     Kj, Tj = jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32)
     uv = jax.jit(warp.warp_depth, static_argnames="size_j")(f32(depth), Kj, Kj, Tj, (w, h)).coords
     fl = uv - jnp.asarray(np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1), jnp.float32)
-    d, angle, front = jax.jit(twoview.triangulate_flow)(fl, Kj, Kj, Tj)
+    d, angle, front = jax.jit(triangulate.triangulate_flow)(fl, Kj, Kj, Tj)
     assert bool(jnp.all(front))
     np.testing.assert_allclose(np.asarray(d), depth, rtol=1e-3)
-    F = jnp.asarray(twoview.fundamental_from_pose(K, K, T[:3, :3], T[:3, 3]), jnp.float32)
-    conf = twoview.depth_confidence(angle, front, jnp.ones((h, w)), epipolar.sampson_map(F, fl))
+    F = jnp.asarray(epipolar.fundamental_from_pose(K, K, T[:3, :3], T[:3, 3]), jnp.float32)
+    conf = triangulate.depth_confidence(angle, front, jnp.ones((h, w)), epipolar.sampson_map(F, fl))
     conf = np.asarray(conf)
     assert np.all((conf >= 0) & (conf <= 1)) and conf.mean() > 0.5
     # nearer points see a wider triangulation angle, hence a higher confidence
@@ -357,18 +358,18 @@ def test_inverse_depth_triangulation_matches_its_reference():
     # reference's 1D minimisation of the reprojection error; parallax (d x1 / d rho at rho = 0)
     # against finite differences; a far point's noise may give rho < 0, it is returned signed
     h, w = 12, 16
-    K = twoview.intrinsics(20.0, w, h)
+    K = epipolar.intrinsics(20.0, w, h)
     T = rigid(rot([0, 1, 0], 3.0), [0.3, 0.02, 0.05])
     depth = np.random.default_rng(0).uniform(1.0, 5.0, (h, w))
     Kj, Tj = jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32)
     uv = warp.warp_depth(f32(depth), Kj, Kj, Tj, (w, h)).coords
     fl = np.asarray(uv) - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1)
-    rho, par, ok = jax.jit(twoview.triangulate_inverse_flow)(f32(fl), Kj, Kj, Tj)
+    rho, par, ok = jax.jit(triangulate.triangulate_inverse_flow)(f32(fl), Kj, Kj, Tj)
     assert bool(jnp.all(ok))
     np.testing.assert_allclose(np.asarray(rho), 1.0 / depth, atol=2e-6)
     noisy = fl + np.random.default_rng(1).normal(0.0, 0.3, fl.shape)
-    rho_n, par_n, _ = twoview.triangulate_inverse_flow(f32(noisy), Kj, Kj, Tj)
-    rho_r, par_r = twoview.triangulate_inverse_flow_reference(noisy, K, K, T)
+    rho_n, par_n, _ = triangulate.triangulate_inverse_flow(f32(noisy), Kj, Kj, Tj)
+    rho_r, par_r = triangulate.triangulate_inverse_flow_reference(noisy, K, K, T)
     np.testing.assert_allclose(np.asarray(rho_n), rho_r, atol=3e-3)
     np.testing.assert_allclose(np.asarray(par_n), par_r, atol=1e-5)
     np.testing.assert_allclose(np.asarray(par), par_r, atol=1e-5)  # does not depend on the flow
@@ -378,7 +379,7 @@ def test_inverse_depth_triangulation_matches_its_reference():
         - np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1)
     p = np.asarray(par)
     gain = np.linalg.norm(p, axis=-1)
-    rho_neg = np.asarray(twoview.triangulate_inverse_flow(f32(flow_inf - 0.5 * p / gain[..., None]), Kj, Kj, Tj)[0])
+    rho_neg = np.asarray(triangulate.triangulate_inverse_flow(f32(flow_inf - 0.5 * p / gain[..., None]), Kj, Kj, Tj)[0])
     np.testing.assert_allclose(rho_neg, -0.5 / (K[0, 0] * gain), rtol=0.05)
 
 
@@ -388,7 +389,7 @@ def test_no_parallax_is_an_input_error():
     with pytest.raises(InputError, match="parallax"):
         twoview.select_second_frame([img, img, img], 0)
     with pytest.raises(InputError):
-        twoview.estimate_focal([img, img], [(0, 1)])
+        focal.estimate_focal([img, img], [(0, 1)])
     with pytest.raises(InputError):
         twoview.initialize_two_view(img, img)
 
@@ -405,8 +406,8 @@ def test_focal_and_pose_on_tum_teddy():
     seq = open_sequence(TEDDY, size=(320, 240))
     idx = list(range(REAL_FIRST, REAL_FIRST + REAL_SPAN + 1))
     frames = [seq[i].rgb for i in idx]
-    pairs = twoview.auto_pairs(len(frames), gaps=REAL_GAPS, stride=REAL_STRIDE)
-    est = twoview.estimate_focal(frames, pairs)
+    pairs = focal.auto_pairs(len(frames), gaps=REAL_GAPS, stride=REAL_STRIDE)
+    est = focal.estimate_focal(frames, pairs)
     gt_f = 535.4 * 0.5
     assert abs(est.focal / gt_f - 1) < REAL_FOCAL_TOL, est.focal
     i, j = 0, REAL_GAPS[-1]

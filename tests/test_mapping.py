@@ -92,7 +92,7 @@ def test_the_refinement_depth_weight_overrides_the_mapping_one():
 
 
 def test_refinement_frames_keep_every_keyframe_and_thin_the_others_evenly():
-    from rosejax.pipeline.driver import refine_frames
+    from rosejax.pipeline.offline import refine_frames
 
     kf = [0, 7, 12, 40]
     tracked = list(range(50))

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rosejax.frontend import flow as flowmod
 from rosejax.frontend import masks
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
@@ -285,8 +286,8 @@ def test_flow_chain_computes_one_window_flow_and_chains_the_rest(monkeypatch):
     aliasing) the chained flows are as right as the direct ones, within their links' summed errors."""
     K, frames, poses, depths, gts = _scene(10, mover_start=0, speed_px=2.0)
     direct_calls, used, chains = [], {}, []
-    orig_direct, orig_evidence = masks.flowmod.flow_with_check, masks.MotionMasker._evidence
-    orig_chain = masks.flowmod.chain_flows
+    orig_direct, orig_evidence = flowmod.flow_with_check, masks.masker.reference_evidence
+    orig_chain = flowmod.chain_flows
 
     def direct(a, b, *args, **kw):
         direct_calls.append((id(a), id(b)))
@@ -297,14 +298,14 @@ def test_flow_chain_computes_one_window_flow_and_chains_the_rest(monkeypatch):
         chains.append((step, earlier, out))
         return out
 
-    def evidence(self, rgb, refs, *args):
-        flows, ev = orig_evidence(self, rgb, refs, *args)
+    def evidence(cfg, geom, dis, rgb, refs, *args):
+        flows, ev = orig_evidence(cfg, geom, dis, rgb, refs, *args)
         used[id(rgb)] = [(id(im), fl) for (im, _), fl in zip(refs, flows)]
         return flows, ev
 
-    monkeypatch.setattr(masks.flowmod, "flow_with_check", direct)
-    monkeypatch.setattr(masks.flowmod, "chain_flows", chain)
-    monkeypatch.setattr(masks.MotionMasker, "_evidence", evidence)
+    monkeypatch.setattr(flowmod, "flow_with_check", direct)
+    monkeypatch.setattr(flowmod, "chain_flows", chain)
+    monkeypatch.setattr(masks.masker, "reference_evidence", evidence)
     _run(K, frames, poses, depths, long_term=False, flow_chain=True, flow_preset="medium")
     ids = [id(f) for f in frames]
     for t in range(5, 10):
@@ -423,14 +424,14 @@ def test_backfill_extent_carries_the_graph_cut_object_back(monkeypatch):
     cut's object, which fills the patchy evidence component (closer to the poster: IoU and recall
     up), instead of that component."""
     K, frames, poses, depths, gts = _scene(16, mover_start=8, speed_px=2.0)
-    orig = masks.MotionMasker.backfill
+    orig = masks.backfill.carry_back
     carried = {}
 
-    def record(self, t, region):
-        carried.setdefault(self.cfg.backfill_extent, []).append((t, region.copy()))
-        return orig(self, t, region)
+    def record(cfg, geom, history, frame_masks, t, region):
+        carried.setdefault(cfg.backfill_extent, []).append((t, region.copy()))
+        return orig(cfg, geom, history, frame_masks, t, region)
 
-    monkeypatch.setattr(masks.MotionMasker, "backfill", record)
+    monkeypatch.setattr(masks.backfill, "carry_back", record)
     recall = lambda r, t: (r & gts[t]).sum() / gts[t].sum()  # noqa: E731
     # the direct 'fast' flows' patchy evidence, and the defaults' (less patchy here: measured IoU
     # 0.73 for the evidence component, 0.75 for the cut's object)
@@ -459,23 +460,23 @@ def test_backfill_extent_carries_back_an_object_the_cut_finds_a_frame_later(monk
         t = at[id(rgb)]
         return np.zeros_like(seeds) if t < found_from[0] else (seeds | gts[t] if seeds.any() else seeds)
 
-    monkeypatch.setattr(masks, "object_extent", extent)
-    orig_call, orig_backfill = masks.MotionMasker.__call__, masks.MotionMasker.backfill
+    monkeypatch.setattr(masks.objects, "object_extent", extent)
+    orig_call, orig_backfill = masks.MotionMasker.__call__, masks.backfill.carry_back
     confirmed, calls = [], []
 
     def call(self, t, *args):
-        was = self.regrow
+        was = self.state.backfill.regrow
         out = orig_call(self, t, *args)
-        if was is None and self.regrow is not None:  # a mover confirmed
+        if was is None and self.state.backfill.regrow is not None:  # a mover confirmed
             confirmed.append(t)
         return out
 
-    def backfill(self, t, region):
+    def backfill(cfg, geom, history, frame_masks, t, region):
         calls.append(t)
-        return orig_backfill(self, t, region)
+        return orig_backfill(cfg, geom, history, frame_masks, t, region)
 
     monkeypatch.setattr(masks.MotionMasker, "__call__", call)
-    monkeypatch.setattr(masks.MotionMasker, "backfill", backfill)
+    monkeypatch.setattr(masks.backfill, "carry_back", backfill)
     _run(K, frames, poses, depths, backfill_extent=True)  # the cut never holds the poster
     assert calls == [] and confirmed and 8 <= confirmed[0] < 14
 
@@ -609,7 +610,7 @@ def test_remask_with_a_static_map_finds_the_walker():
     the walker) at the true poses, the recomputed masks cover the walker and little else."""
     from rosejax.data.synthetic import generate
     from rosejax.backend.reseed import seed_from_depth
-    from rosejax.pipeline.driver import remask_with_map
+    from rosejax.backend.rounds import remask_with_map
     from rosejax.core.state import add_gaussians, empty_pool
     from rosejax.core.types import Camera
 
@@ -620,7 +621,7 @@ def test_remask_with_a_static_map_finds_the_walker():
     sel = list(range(0, n, 3))
     pool = add_gaussians(empty_pool(1024, 1), seed_from_depth(seq.rgb[sel], seq.depth[sel], seq.masks[sel],
                                                                seq.c2w[sel], K, stride=2))
-    # the settings of the pipeline's last round (refine.remask_trust_map, remask_rigid_factor 2,
+    # the settings of the pipeline's last round (the masks_rounds preset: rigid_factor 2,
     # the map veto from round 2). With the online settings (MaskConfig()) the chained window flows
     # (masks.flow_chain) give more false alarms here: 0.080 of the frame against 0.045 direct
     # (IoU 0.50 / 0.51); with these 0.037 / 0.030 (IoU 0.59 / 0.60)

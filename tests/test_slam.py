@@ -180,7 +180,7 @@ def test_in_frustum_hides_far_off_axis_centres():
 
 
 def test_move_anchored_moves_only_its_keyframes_gaussians():
-    from rosejax.pipeline.driver import move_anchored
+    from rosejax.pipeline.offline import move_anchored
     from rosejax.core.state import insert_gaussians
     from tests.helpers import random_gaussians
 
@@ -205,7 +205,8 @@ def test_move_anchored_moves_only_its_keyframes_gaussians():
 
 
 def test_bundle_adjustment_recovers_perturbed_poses(room):
-    from rosejax.init.twoview import Star, bundle_adjust_poses
+    from rosejax.backend.ba import bundle_adjust_poses
+    from rosejax.backend.tracks import Star
 
     # stars from exact projections of the room's depth: keyframes 0, 3, 6, 9
     frames = [0, 3, 6, 9]
@@ -261,8 +262,8 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     from rosejax.io.ply import read_gaussians_ply
     from rosejax.run import main
 
-    out = tmp_path / "run"
-    args = [str(static_dir), "--out", str(out), "--quiet"]
+    out, rec = tmp_path / "run", tmp_path / "rec"
+    args = [str(static_dir), "--out", str(out), "--quiet", "--record", str(rec)]
     for s in SMALL:
         args += ["--set", s]
     assert main(args) == 0
@@ -305,6 +306,21 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert img.shape == ref.shape and psnr(img, ref) > 15.0
     depth = cv2.imread(str(rdir / "depth" / f"{kfs[0]}.png"), cv2.IMREAD_UNCHANGED)
     assert depth.dtype == np.uint16 and (depth > 0).mean() > 0.5
+    # record and replay: every back-end stage's input was saved; replaying the last mask round
+    # alone reproduces the run's final map and trajectory
+    assert {p.stem for p in rec.glob("*.pkl")} == {"bundle_adjust", "refine", "mask_round_1", "mask_round_2",
+                                                    "mask_round_3", "result"}
+    from rosejax.pipeline.replay import replay
+
+    _, before, after = replay(rec / "mask_round_3.pkl", log=lambda _: None)
+    assert int(np.asarray(after.pool.active).sum()) == g.count
+    ok = after.poses.ok
+    np.testing.assert_allclose(after.poses.c2w[ok][:, :3, 3], traj.positions, atol=1e-6)
+    assert before.keyframes.frames == after.keyframes.frames
+    from rosejax.replay import main as replay_main
+
+    assert replay_main([str(rec / "result.pkl"), "--set", "mesh.enabled=false"]) == 0
+    assert replay_main([str(tmp_path / "missing.pkl")]) == 2
 
 
 def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
@@ -333,8 +349,8 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.final_w_depth=-1", "refine.final_w_depth"), ("refine.final_w_depth=nan", "refine.final_w_depth"),
                      ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve"),
                      ("mapping.carve=-0.1", "mapping.carve"), ("mapping.carve=nan", "mapping.carve"),
-                     ("refine.remask_rigid_factor=0", "refine.remask_rigid_factor"),
-                     ("refine.remask_trust_map=2", "refine.remask_trust_map"), ("masks.map_photo=maybe", "masks.map_photo"),
+                     ("masks_rounds.rigid_factor=0", "masks_rounds.rigid_factor"),
+                     ("masks_rounds.map_photo=2", "masks_rounds.map_photo"), ("masks.map_photo=maybe", "masks.map_photo"),
                      ("masks.flow_chain=2", "masks.flow_chain"), ("masks.flow_preset=slow", "masks.flow_preset"),
                      ("refine.remask_veto_from=-1", "refine.remask_veto_from"),
                      ("refine.remask_veto_from=1.5", "refine.remask_veto_from"),
@@ -360,7 +376,8 @@ def test_slam_step_scans_and_is_deterministic():
     import jax
 
     from rosejax.config import defaults
-    from rosejax.pipeline.driver import _inputs, step_params
+    from rosejax.config.build import step_params
+    from rosejax.pipeline.online import step_inputs as _inputs
     from rosejax.core.step import max_spawn, slam_step
     from rosejax.core.state import init_state
 
@@ -391,7 +408,7 @@ def test_slam_step_scans_and_is_deterministic():
 
 
 def test_grid_index_addresses_the_grid_observations(room):
-    from rosejax.init.twoview import grid_index, grid_observations
+    from rosejax.backend.tracks import grid_index, grid_observations
     from rosejax.geometry.epipolar import sample_correspondences
 
     fl, _ = _flow_result(room, 0, 3)

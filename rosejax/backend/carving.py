@@ -58,8 +58,7 @@ def seen_through(means: Float[Array, "M 3"], anchor: Int[Array, " M"], frame: in
     keyframes inside the free space of the new keyframe ``frame`` (``depth_new``), and those the new
     keyframe spawned (``anchor == frame``) inside the free space of any of the earlier keyframes
     (``w2c_old``, ``depth_old``). A mover that the mask missed leaves Gaussians where other views
-    see the background through (measured on one teddy_walker_dev map: the walker rebuilt at 0.2-0.3x
-    the depth of the background behind it); a static surface is seen through by no view."""
+    see the background through; a static surface is seen through by no view."""
     own = anchor == frame
     hit = ~own & in_free_space(means, w2c_new, K, depth_new, margin)
     if w2c_old.shape[0]:

@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from rosejax.config.schema import RefineSettings
 from rosejax.core.lie import se3_exp
 from rosejax.core.losses import weighted_l1
 from rosejax.raster import render_with_capacity
@@ -27,21 +28,24 @@ from rosejax.core.step import StepParams
 from rosejax.core.state import GaussianPool, renderable, without_features
 from rosejax.core.types import Camera, Gaussians
 
+#: the defaults of the config's ``refine`` section: the one source of RefineParams' defaults
+_REFINE = RefineSettings()
+
 
 @dataclasses.dataclass(frozen=True)
 class RefineParams:
     step: StepParams = StepParams()
-    lr_rotation: float = 2e-4
-    lr_translation: float = 2e-4  # in units of the scene's depth scale
-    lr_focal: float = 2e-4  # on log f
-    refine_poses: bool = True
-    refine_focal: bool = True
+    lr_rotation: float = _REFINE.lr_rotation
+    lr_translation: float = _REFINE.lr_translation  # in units of the scene's depth scale
+    lr_focal: float = _REFINE.lr_focal  # on log f
+    refine_poses: bool = _REFINE.poses
+    refine_focal: bool = _REFINE.focal
     #: every opacity is clipped to at most this before the iterations (0: off), and Gaussians
     #: still below prune_opacity after them are removed: 3DGS's opacity reset, which clears the
-    #: floaters that an online map accumulates (measured on teddy_walker_dev: +1.2 dB behind the
-    #: walker over 600 iterations, against +0.25 dB for the same iterations without it)
-    opacity_reset: float = 0.01
-    prune_opacity: float = 0.02
+    #: floaters that an online map accumulates
+    #: (measured in docs/results.md)
+    opacity_reset: float = _REFINE.opacity_reset
+    prune_opacity: float = _REFINE.prune_opacity
     #: ... only in a refinement of at least this many iterations: the opacities need a few hundred
     #: steps to come back (10 iterations after a reset left a 30-frame test map empty)
     reset_min_iters: int = 300

@@ -1,6 +1,7 @@
 """YAML configuration: package defaults, ``inherit_from`` chains, ``--set key=value`` overrides.
 
-Every key a user writes must exist in the defaults (``rosejax/config/default.yaml``) and keep
+Every key a user writes must exist in the defaults (``rosejax/config/default.yaml``, written from
+``rosejax/config/schema.py`` by ``python -m rosejax.config``) and keep
 its type, so that a typo or a wrong value is an error naming the file and key instead of a
 silently ignored setting. The resolved configuration is what a run saves as ``config.yaml``.
 """

@@ -56,6 +56,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
+from rosejax.config.schema import MappingSettings
 from rosejax.geometry.warp import backproject
 from rosejax.core.keyframes import (
     background_depth,
@@ -78,6 +79,9 @@ from rosejax.core.state import (
 from rosejax.core.tracking import Targets, TrackingConfig, track_level
 from rosejax.core.types import Camera, Gaussians
 
+#: the defaults of the config's ``mapping`` section: the one source of StepParams' defaults
+_MAPPING = MappingSettings()
+
 
 @dataclasses.dataclass(frozen=True)
 class StepParams:
@@ -87,43 +91,43 @@ class StepParams:
     #: intersection-buffer size at the working resolution (levels get it scaled by 1/f^2)
     capacity: int = 1 << 18
     #: spawn one Gaussian per seed_stride x seed_stride pixel block at most
-    seed_stride: int = 2
+    seed_stride: int = _MAPPING.seed_stride
     #: a pixel spawns where the rendered alpha is below this ...
-    densify_tau: float = 0.5
+    densify_tau: float = _MAPPING.densify_tau
     #: ... or where the pseudo-depth is in front of this fraction of the rendered depth
-    densify_depth_ratio: float = 0.8
+    densify_depth_ratio: float = _MAPPING.densify_depth_ratio
     #: pseudo-depth confidence a pixel needs to spawn a Gaussian
-    seed_min_confidence: float = 0.2
-    lr_means: float = 2e-4
-    lr_log_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lr_opacity_logits: float = 5e-2
-    lr_colors: float = 5e-3
-    lr_features: float = 1e-3
-    w_depth: float = 0.2
+    seed_min_confidence: float = _MAPPING.seed_min_confidence
+    lr_means: float = _MAPPING.lr_means
+    lr_log_scales: float = _MAPPING.lr_log_scales
+    lr_quats: float = _MAPPING.lr_quats
+    lr_opacity_logits: float = _MAPPING.lr_opacity_logits
+    lr_colors: float = _MAPPING.lr_colors
+    lr_features: float = _MAPPING.lr_features
+    w_depth: float = _MAPPING.w_depth
     #: fraction of the mapping iterations spent on the newest keyframe (the rest: random ring slots)
-    newest_fraction: float = 0.5
-    prune_opacity: float = 0.005
-    prune_relative_size: float = 0.2
+    newest_fraction: float = _MAPPING.newest_fraction
+    prune_opacity: float = _MAPPING.prune_opacity
+    prune_relative_size: float = _MAPPING.prune_relative_size
     #: a Gaussian in front of this fraction of a confident keyframe pseudo-depth is a floater
     floater_ratio: float = 0.5
     floater_min_confidence: float = 0.5
     #: L_sem (Eq. 11): feature L1 of the mapped keyframe against its semantic target
-    w_sem: float = 0.1
+    w_sem: float = _MAPPING.w_sem
     #: L_sc (Eq. 9): semantic consistency with the previous ring keyframe (0: no second render)
-    w_sc: float = 0.05
+    w_sc: float = _MAPPING.w_sc
     #: L_sc renders the previous keyframe at 1/sc_factor resolution ...
-    sc_factor: int = 2
+    sc_factor: int = _MAPPING.sc_factor
     #: ... on every sc_every-th mapping iteration; False: L_sc's gradient reaches the Gaussians
     #: through the mapped keyframe's render only (j's render is a constant: no second backward)
-    sc_every: int = 1
-    sc_prev_grad: bool = True
+    sc_every: int = _MAPPING.sc_every
+    sc_prev_grad: bool = _MAPPING.sc_prev_grad
     #: occlusion buffer, occlusion-weighted keyframe sampling and L_occ (off: uniform, no L_occ)
-    occlusion_aware: bool = True
+    occlusion_aware: bool = _MAPPING.occlusion_aware
     #: L_occ (Eq. 8): colour + depth L1 on the mapped keyframe's occlusion buffer
-    w_occ: float = 0.5
+    w_occ: float = _MAPPING.w_occ
     #: a ring slot is drawn in proportion to 1 + occ_gain x (its occluded-area fraction)
-    occ_gain: float = 10.0
+    occ_gain: float = _MAPPING.occ_gain
     #: the map's rendered depth stands for the background behind a mover where alpha >= this
     occ_min_alpha: float = 0.5
 

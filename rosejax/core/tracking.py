@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from rosejax.config.schema import TrackingSettings
 from rosejax.errors import InputError
 from rosejax.core.lie import se3_exp
 from rosejax.core.losses import tracking_loss
@@ -27,26 +28,29 @@ from rosejax.raster import capacity_for, render_with_capacity, required_capacity
 from rosejax.core.state import without_features
 from rosejax.core.types import Camera, Gaussians
 
+#: the defaults of the config's ``tracking`` section: the one source of TrackingConfig's defaults
+_TRACKING = TrackingSettings()
+
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     #: image downsampling factor of each pyramid level, coarse to fine (at 160x120 a level of
     #: 1/4 is 40x30 pixels: too coarse to constrain the pose, measured on the synthetic room)
-    levels: tuple[int, ...] = (2, 1)
+    levels: tuple[int, ...] = _TRACKING.levels
     #: Adam iterations per level (an upper bound: a level stops early on small updates)
-    iters: tuple[int, ...] = (40, 60)
+    iters: tuple[int, ...] = _TRACKING.iters
     #: Adam step for the rotation vector (rad) and the translation (in units of the median
     #: rendered depth, so that it does not depend on the arbitrary monocular scale)
-    lr_rotation: float = 2e-3
-    lr_translation: float = 2e-3
-    lr_exposure: float = 1e-2
+    lr_rotation: float = _TRACKING.lr_rotation
+    lr_translation: float = _TRACKING.lr_translation
+    lr_exposure: float = _TRACKING.lr_exposure
     #: pixels whose rendered alpha is at or below this are not used (silhouette mask)
-    tau_sil: float = 0.9
-    w_color: float = 0.9
-    w_depth: float = 0.1
-    w_sem: float = 0.0
+    tau_sil: float = _TRACKING.tau_sil
+    w_color: float = _TRACKING.w_color
+    w_depth: float = _TRACKING.w_depth
+    w_sem: float = _TRACKING.w_sem
     #: a level stops when the last update moved the camera less than this (rad / median depth)
-    tol: float = 1e-5
+    tol: float = _TRACKING.tol
 
     def __post_init__(self):
         if len(self.levels) != len(self.iters) or not self.levels:

@@ -37,12 +37,8 @@ import numpy as np
 
 from rosejax.geometry import epipolar
 from rosejax.frontend import flow as flowmod
-from rosejax.init.twoview import (
-    ANGLE_REF_DEG,
-    fundamental_from_pose,
-    triangulate_flow,
-    triangulate_inverse_flow,
-)
+from rosejax.geometry.epipolar import fundamental_from_pose
+from rosejax.init.triangulate import ANGLE_REF_DEG, triangulate_flow, triangulate_inverse_flow
 from rosejax.geometry.warp import backproject
 from rosejax.core.lie import rotation_angle_deg
 
@@ -148,10 +144,8 @@ def triangulate_inverse_depth(flow_nx: np.ndarray, conf: np.ndarray, T_xn: np.nd
     (parallax / ANGLE_REF)^2 is the usual angle weight. Unlike a weight computed from the
     triangulated point's own angle, it does not depend on the measured depth (the keyframe filter,
     ``fuse_keyframe_depth``, uses the same information through ``triangulate_inverse_flow``). The
-    wide-baseline threshold below is on rho^2 x information, the relative precision, which does
-    depend on the estimate; replayed on one teddy_walker_dev run's 37 wide pairs, a threshold on
-    the information alone gave the same far-background depth (1.21 x against 1.18 x the sensor's,
-    coverage 11 % against 9 %): over a wide baseline the coverage is set by the flow checks.
+    wide-baseline threshold below is on rho^2 x information, the relative precision (over a wide
+    baseline the coverage is set by the flow checks; docs/results.md).
     """
     h, w = flow_nx.shape[:2]
     T_nx = np.linalg.inv(T_xn)  # camera n -> camera x
@@ -247,13 +241,7 @@ def fuse_keyframe_depth(prev_depth: np.ndarray, prev_weight: np.ndarray, flow: f
     triangulation with ANGLE_REF of parallax at the median depth. It does not depend on the
     pixel's own estimate, so thresholds on it (PnP, seeding) select without bias, and a far
     pixel gets the weight of its inverse depth's precision (what its reprojection into other
-    views depends on). Measured on a run of TUM teddy + walker (38 keyframes, the run's final
-    poses; median over keyframes, static pixels with confidence >= 0.2 against the sensor depth):
-    pixels beyond 3 m at 0.58 x their depth with the previous filter (weight from the
-    triangulated point's own angle, fused in depth), 0.92 x with this one; coverage 44 -> 66 %;
-    pixels within 2 m unchanged (1.04 x). A texture term (structure tensor along the epipolar
-    line) was tried and dropped: DIS's fb-consistent fill-in on the white walls survives it and
-    the noisy but unbiased far pixels do not (far 0.53 x, coverage 17 %).
+    views depends on). (The measured comparison with the earlier filter is in docs/results.md.)
     """
     h, w = prev_depth.shape
     grid = flowmod.pixel_grid(h, w)

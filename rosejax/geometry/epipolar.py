@@ -4,7 +4,11 @@ Two halves:
 
 * host side (numpy / OpenCV): :func:`sample_correspondences` picks a regular grid of confident
   flow correspondences and :func:`estimate_fundamental` fits F to them with OpenCV's USAC
-  (MAGSAC++ by default) under a fixed RNG seed, so runs are reproducible;
+  (MAGSAC++ by default) under a fixed RNG seed, so runs are reproducible. The calibrated side
+  of a pair sits here too, shared by the two-view start and the bundle adjustment: the camera
+  model of the self-calibration (:func:`intrinsics`: square pixels, zero skew, principal point at
+  the centre), F of a pose (:func:`fundamental_from_pose`), a float64 signed Sampson residual
+  for least squares (:func:`signed_sampson`) and the 5-point pose (:func:`essential_pose`);
 * JAX side (pure, jit-compatible, differentiable): :func:`sampson_distance` for point lists and
   :func:`sampson_map` for a whole flow field. ``sampson_distance_reference`` is the slow,
   obvious per-point loop the tests compare against.
@@ -30,25 +34,37 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from rosejax.core.constants import REFERENCE_WIDTH
 from rosejax.errors import InputError
 
-#: grid step (px at 640 wide) between sampled correspondences: ~4800 points, plenty for RANSAC
-#: and cheap for the 1D focal search; scaled with the image width
-GRID_STEP_640: int = 8
-#: most correspondences handed to RANSAC (a random subset is taken beyond this, fixed seed)
+#: grid step (px at REFERENCE_WIDTH wide) between sampled correspondences, scaled with the
+#: width: ~4800 points, plenty for RANSAC and cheap for the 1D focal search. Fixed: a sampling
+#: density that serves every scene (a denser grid only costs time)
+GRID_STEP: int = 4
+#: most correspondences handed to RANSAC (a random subset is taken beyond this, fixed seed).
+#: Fixed: a cap on RANSAC's time; F does not get better beyond a few thousand points
 MAX_POINTS: int = 6000
-#: fewest correspondences for a meaningful fit (8-point minimum plus a margin for outliers)
+#: fewest correspondences for a meaningful fit (8-point minimum plus a margin for outliers).
+#: Fixed: a property of the model, not of the scene
 MIN_POINTS: int = 32
 #: RANSAC inlier threshold in pixels (point-to-epipolar-line); DIS MEDIUM is accurate to ~0.2 px
-#: on static texture, so 1 px keeps the static scene and rejects most moving pixels
+#: on static texture, so 1 px keeps the static scene and rejects most moving pixels. Fixed: a
+#: property of DIS's error, not of the scene
 RANSAC_THRESHOLD_PX: float = 1.0
+#: RANSAC's confidence of having drawn an all-inlier sample. Fixed: the usual 99.9 %, which makes
+#: a missed model far rarer than a bad flow
 RANSAC_CONFIDENCE: float = 0.999
+#: most RANSAC iterations. Fixed: bounds the time of a hopeless pair (few inliers); a usable pair
+#: stops far earlier on the confidence
 RANSAC_MAX_ITERS: int = 2000
-#: USAC variant (OpenCV 4.5+): MAGSAC++ scoring is least sensitive to the threshold
+#: USAC variant (OpenCV 4.5+): MAGSAC++ scoring is least sensitive to the threshold. Fixed: the
+#: most robust choice on every scene tried
 DEFAULT_METHOD: int = cv2.USAC_MAGSAC
-#: fixed seed for cv2.setRNGSeed (and numpy subsampling): reproducible masks and focals
+#: fixed seed for cv2.setRNGSeed (and numpy subsampling): reproducible masks and focals. Fixed:
+#: reproducibility, not a tuning
 RNG_SEED: int = 0
-#: guards the Sampson denominator against 0 (exactly degenerate F or points at the epipole)
+#: guards the Sampson denominator against 0 (exactly degenerate F or points at the epipole).
+#: Fixed: a numerical guard, far below any real denominator
 SAMPSON_EPS: float = 1e-12
 
 
@@ -71,8 +87,8 @@ class FundamentalResult:
 
 
 def grid_step(width: int) -> int:
-    """Grid step for an image ``width`` pixels wide (GRID_STEP_640 at 640, at least 2)."""
-    return max(2, int(round(GRID_STEP_640 * width / 640.0)))
+    """Grid step for an image ``width`` pixels wide (GRID_STEP at REFERENCE_WIDTH, at least 2)."""
+    return max(2, int(round(GRID_STEP * width / REFERENCE_WIDTH)))
 
 
 def sample_correspondences(flow: np.ndarray, confidence: np.ndarray | None = None, *,
@@ -138,13 +154,63 @@ def estimate_fundamental(flow: np.ndarray, confidence: np.ndarray | None = None,
     return FundamentalResult(F, pts0, pts1, inl, w)
 
 
+# --- host side: the calibrated pair -----------------------------------------------------------
+
+
+def principal_point(width: int, height: int) -> tuple[float, float]:
+    """Image centre in the pixel-centre convention: ((W - 1) / 2, (H - 1) / 2)."""
+    return (width - 1) / 2.0, (height - 1) / 2.0
+
+
+def intrinsics(focal: float, width: int, height: int) -> np.ndarray:
+    """(3, 3) K with square pixels, zero skew and the principal point at the image centre."""
+    cx, cy = principal_point(width, height)
+    return np.array([[focal, 0.0, cx], [0.0, focal, cy], [0.0, 0.0, 1.0]])
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def fundamental_from_pose(K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray
+                          ) -> np.ndarray:
+    """F with x1^T F x0 = 0 for x1 = K1 (R X + t), x0 = K0 X: K1^-T [t]x R K0^-1."""
+    return np.linalg.inv(K1).T @ _skew(t) @ R @ np.linalg.inv(K0)
+
+
+def signed_sampson(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """Signed Sampson residual (px) of (N, 3) homogeneous points: x1^T F x0 / sqrt(den).
+
+    numpy float64 twin of :func:`sampson_distance` (sign kept for least squares): it runs inside
+    scipy's host-side solvers, where float64 finite differences matter and device round trips
+    would dominate.
+    """
+    fx0 = x0 @ F.T
+    ftx1 = x1 @ F
+    num = np.sum(x1 * fx0, axis=1)
+    den = fx0[:, 0] ** 2 + fx0[:, 1] ** 2 + ftx1[:, 0] ** 2 + ftx1[:, 1] ** 2
+    return num / np.sqrt(np.maximum(den, SAMPSON_EPS))
+
+
+def essential_pose(pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray,
+                   seed: int = RNG_SEED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """5-point E (USAC) + cheirality: (R (3, 3), unit t (3,), inliers (N,) bool), x1 = R x0 + t."""
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(pts0, pts1, K, cv2.USAC_MAGSAC, RANSAC_CONFIDENCE,
+                                   RANSAC_THRESHOLD_PX)
+    if E is None or E.shape != (3, 3):
+        raise InputError("relative pose: no essential matrix found (no parallax?)")
+    _, R, t, mask_pose = cv2.recoverPose(E, pts0, pts1, K, mask=mask.copy())
+    return R, t.ravel() / np.linalg.norm(t), mask_pose.ravel() > 0
+
+
 # --- JAX side: Sampson distance --------------------------------------------------------------
 
 
 def _sampson_components(F: Float[Array, "3 3"], u1, v1, u2, v2):
     """Squared-pixel Sampson distance of (u1, v1) -> (u2, v2) (any equal shapes), written out per
-    component: stacking homogeneous vectors made XLA's CPU code ~6x slower on a dense image
-    (5 flows at 320x240: 10.4 -> 1.7 ms, measured)."""
+    component: stacking homogeneous vectors makes XLA's CPU code several times slower on a dense
+    image."""
     l0 = F[0, 0] * u1 + F[0, 1] * v1 + F[0, 2]  # F x1: the epipolar line of x1 in image 2
     l1 = F[1, 0] * u1 + F[1, 1] * v1 + F[1, 2]
     l2 = F[2, 0] * u1 + F[2, 1] * v1 + F[2, 2]

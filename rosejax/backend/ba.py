@@ -1,0 +1,527 @@
+"""Bundle adjustment of frame poses (and the focal) on star tracks, point depths eliminated.
+
+Two entry points over :class:`rosejax.backend.tracks.Star` tracks:
+
+* :func:`bundle_adjust_stars`: f and the poses of all frames of the stars, from two-view starts
+  (the second half of the focal self-calibration, :mod:`rosejax.init.focal`). Frames shared
+  between stars tie them into one trajectory: the multi-view constraints fix f far better than
+  the pairs' fundamental matrices.
+* :func:`bundle_adjust_poses`: the keyframes of a run, from given poses (f fixed by default).
+
+Both minimise the robust (soft-L1) reprojection error of all tracks. Each point's inverse depth
+along its reference ray is solved in closed form for the current poses (variable projection,
+:func:`_project_star`), which leaves only 1 + 6 x (frames) unknowns: the per-star normal
+equations come from exact forward-mode Jacobians in JAX (float64) and the hand-written
+Levenberg-Marquardt loop of :mod:`rosejax.backend.lm` solves them. Observations far off after a
+first solve are trimmed (the closed-form depths are not robust) and the problem is solved again.
+
+Poses are world-to-camera (R, t) with x_cam = R x_world + t in the OpenCV camera frame; pixels
+(u, v) with the pixel-centre convention of :mod:`rosejax.geometry.epipolar`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.backend.lm import levenberg_marquardt
+from rosejax.backend.tracks import MIN_POINTS_PER_STAR, STAR_POINTS, Star
+from rosejax.errors import InputError
+from rosejax.geometry import epipolar
+from rosejax.geometry.epipolar import intrinsics, principal_point
+
+#: focal bounds as multiples of the image width: 0.3 W (~117 deg horizontal field of view) to
+#: 3 W (~19 deg) covers phone, action and webcam lenses. Fixed: a property of the cameras
+#: rosejax serves, not of the scene (also the range of the focal search, rosejax.init.focal)
+FOCAL_RANGE_W: tuple[float, float] = (0.3, 3.0)
+#: residual scale (px) of the soft-L1 loss of the bundle adjustment and the two-view pose
+#: refinement (~ 3-5 x the DIS flow noise: inliers are weighted almost quadratically, outliers
+#: linearly). Fixed: a property of DIS's error, not of the scene
+REFINE_LOSS_SCALE_PX: float = 1.0
+#: bundle-adjustment shapes are padded to multiples of these (stars, points per star). Fixed:
+#: compile-cache granularity (each new shape is an XLA compile), no effect on the result
+STAR_BUCKET: int = 8
+POINT_BUCKET: int = 100
+#: observations with a reprojection residual above this (px) are dropped before the final solve.
+#: Fixed: ~15 x DIS's flow noise, so only gross flow errors (movers, occlusions) go
+BA_OUTLIER_PX: float = 3.0
+#: relative cost / step tolerance of the bundle adjustment: 1e-6 stops once f moves < ~0.01 %.
+#: Fixed: far below the focal's real scatter, so tighter only costs iterations
+BA_FTOL: float = 1e-6
+#: Levenberg-Marquardt iterations per solve. Fixed: the solves converge in far fewer; a bound
+#: on time, not a tuning
+BA_MAX_ITERS: int = 50
+#: Gauss-Newton steps of the closed-form per-point inverse depth. Fixed: the linear start is
+#: already close; two steps reach the reprojection optimum well below the flow noise
+INV_DEPTH_GN_STEPS: int = 2
+#: smallest inverse depth (unit-baseline units): points at most 1e6 baselines away. Fixed: a
+#: numerical floor (such points carry no depth information anyway)
+RHO_MIN: float = 1e-6
+
+
+def rodrigues(r, xp=np):
+    """(..., 3) rotation vectors -> (..., 3, 3) rotations (numpy or jax.numpy via ``xp``).
+
+    Written in theta^2 with a series below 1e-8 so that it is exact and differentiable at 0,
+    where every bundle-adjustment update starts.
+    """
+    th2 = xp.sum(r * r, axis=-1)[..., None, None]
+    small = th2 < 1e-8
+    th = xp.sqrt(xp.where(small, 1.0, th2))
+    a = xp.where(small, 1.0 - th2 / 6.0, xp.sin(th) / th)
+    b = xp.where(small, 0.5 - th2 / 24.0, (1.0 - xp.cos(th)) / xp.where(small, 1.0, th2))
+    z = xp.zeros_like(r[..., 0])
+    k = xp.stack([xp.stack([z, -r[..., 2], r[..., 1]], -1),
+                  xp.stack([r[..., 2], z, -r[..., 0]], -1),
+                  xp.stack([-r[..., 1], r[..., 0], z], -1)], -2)
+    return xp.eye(3) + a * k + b * (k @ k)
+
+
+def _project_star(f, pp, pts, obs, mask, R, t, xp=np, gn_steps: int = INV_DEPTH_GN_STEPS):
+    """Per-point inverse depth (variable projection) and reprojection residuals of one star.
+
+    pts (N, 2), obs (V, N, 2), mask (V, N), R (V, 3, 3), t (V, 3) -> (rho (N,) inverse depth
+    along each reference ray, residuals (V, N, 2) px, 0 off mask). With X = ray / rho the view
+    point is proportional to R ray + rho t, so each projection is linear in rho up to the
+    division: a linear least-squares start plus a few Gauss-Newton steps gives the
+    reprojection-optimal rho in closed form, which removes the N point parameters from the
+    outer solver. Works for numpy and jax.numpy (``xp``).
+    """
+    c = xp.asarray(pp)
+    ray = xp.concatenate([(pts - c) / f, xp.ones(pts.shape[:-1] + (1,))], -1)  # (N, 3)
+    a = xp.einsum("vij,nj->vni", R, ray)  # (V, N, 3) ray direction in each view
+    tt = t[:, None, :]  # (V, 1, 3)
+    nrm = (obs - c) / f  # (V, N, 2) normalised observed coordinates
+    m = mask[..., None]
+    A = nrm * tt[..., 2:3] - tt[..., :2]
+    B = a[..., :2] - nrm * a[..., 2:3]
+    rho = xp.sum(xp.where(m, A * B, 0.0), (0, 2)) / xp.maximum(
+        xp.sum(xp.where(m, A * A, 0.0), (0, 2)), 1e-20)
+    rho = xp.maximum(rho, RHO_MIN)
+
+    def residual(rho):
+        q = a + rho[None, :, None] * tt  # (V, N, 3)
+        z = q[..., 2:3]
+        z = xp.where(xp.abs(z) < 1e-9, 1e-9, z)
+        return q, z, f * q[..., :2] / z + c - obs
+
+    for _ in range(gn_steps):
+        q, z, r = residual(rho)
+        J = f * (tt[..., :2] * z - q[..., :2] * tt[..., 2:3]) / z ** 2  # d residual / d rho
+        step = xp.sum(xp.where(m, J * r, 0.0), (0, 2)) / xp.maximum(
+            xp.sum(xp.where(m, J * J, 0.0), (0, 2)), 1e-20)
+        rho = xp.maximum(rho - step, RHO_MIN)
+    return rho, xp.where(m, residual(rho)[2], 0.0)
+
+
+def _init_star(star: Star, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Initial (R (V, 3, 3), t (V, 3), usable views (V,) bool) of a star at intrinsics K.
+
+    Each view's pose comes from its own essential matrix (unit t); the translations of views
+    1..V-1 are then scaled to view 0's gauge by the median ratio of their two-view inverse depths
+    on shared points.
+    """
+    V = len(star.views)
+    Rs, ts, ok = np.tile(np.eye(3), (V, 1, 1)), np.tile([0.0, 0.0, 1.0], (V, 1)), np.zeros(V, bool)
+    for v in range(V):
+        mk = star.mask[v]
+        if mk.sum() < MIN_POINTS_PER_STAR:
+            continue
+        try:
+            Rs[v], ts[v], _ = epipolar.essential_pose(star.pts[mk], star.obs[v][mk], K)
+            ok[v] = True
+        except InputError:
+            continue
+    if not ok[0]:
+        return Rs, ts, np.zeros(V, bool)
+    pp = (K[0, 2], K[1, 2])
+    rhos = [_project_star(K[0, 0], pp, star.pts, star.obs[v:v + 1], star.mask[v:v + 1],
+                          Rs[v:v + 1], ts[v:v + 1])[0] for v in range(V)]
+    for v in range(1, V):
+        both = star.mask[0] & star.mask[v]
+        if not ok[v] or both.sum() < MIN_POINTS_PER_STAR:
+            ok[v] = False
+            continue
+        ts[v] *= float(np.median(rhos[v][both] / rhos[0][both]))
+    return Rs, ts, ok
+
+
+def _init_graph(stars: Sequence[Star], inits: Sequence[tuple], link: bool = True):
+    """Chain the stars' relative poses inits[k] = (R (V, 3, 3), t (V, 3), ok (V,)) into
+    absolute poses of frame nodes.
+
+    Stars are taken in reference-frame order. With ``link``, a star whose reference frame already
+    has a pose gets its scale from the views that also have one (median ratio of translation
+    lengths) and poses its other views; a star that cannot be linked (or every star, without
+    ``link``) starts a new component with its reference frame at the origin and its own scale.
+    Nodes are (frame, component) pairs with world-to-camera poses in their component's frame.
+
+    Returns (nodes [(frame, comp)], R0 (K, 3, 3), t0 (K, 3), ref_node (S,), view_nodes
+    (S, V) (padding: the ref node), views_ok (S, V) bool, kept star indices).
+    """
+    node_of: dict = {}
+    R0: list = []
+    t0: list = []
+
+    def add(frame, comp, R, t):
+        node_of[(frame, comp)] = len(R0)
+        R0.append(R)
+        t0.append(t)
+
+    n_comp = 0
+    refs, views, oks, kept = [], [], [], []
+    for k in sorted(range(len(stars)), key=lambda k: stars[k].ref):
+        star = stars[k]
+        Rs, ts, ok = inits[k]
+        if not ok[0]:
+            continue
+        comp, lam = None, None
+        # link into the first component that poses the reference and one of the views
+        for c in range(n_comp if link else 0):
+            if (star.ref, c) not in node_of:
+                continue
+            Ri, ti = R0[node_of[(star.ref, c)]], t0[node_of[(star.ref, c)]]
+            ratios = []
+            for v, j in enumerate(star.views):
+                if ok[v] and (j, c) in node_of:
+                    Rj, tj = R0[node_of[(j, c)]], t0[node_of[(j, c)]]
+                    t_ji = tj - Rj @ Ri.T @ ti
+                    ratios.append(np.linalg.norm(t_ji) / max(np.linalg.norm(ts[v]), 1e-12))
+            if ratios:
+                comp, lam = c, float(np.median(ratios))
+                break
+        if comp is None:
+            comp, lam = n_comp, 1.0
+            n_comp += 1
+            add(star.ref, comp, np.eye(3), np.zeros(3))
+        Ri, ti = R0[node_of[(star.ref, comp)]], t0[node_of[(star.ref, comp)]]
+        for v, j in enumerate(star.views):
+            if ok[v] and (j, comp) not in node_of:
+                add(j, comp, Rs[v] @ Ri, Rs[v] @ ti + lam * ts[v])
+        refs.append(node_of[(star.ref, comp)])
+        views.append([node_of[(j, comp)] if ok[v] else node_of[(star.ref, comp)]
+                      for v, j in enumerate(star.views)])
+        oks.append(ok)
+        kept.append(k)
+    if not kept:
+        raise InputError("bundle adjustment: no frame pair could be initialised")
+    nodes = sorted(node_of, key=node_of.get)
+    V = max(len(v) for v in views)
+    view_nodes = np.array([v + [r] * (V - len(v)) for v, r in zip(views, refs)])
+    views_ok = np.array([np.r_[o, np.zeros(V - len(o), bool)] for o in oks])
+    return nodes, np.stack(R0), np.stack(t0), np.array(refs), view_nodes, views_ok, kept
+
+
+class _Problem(NamedTuple):
+    """A bundle-adjustment problem: S stars padded to V views and N points, K frame nodes."""
+
+    pts: np.ndarray  # (S, N, 2) reference pixels
+    obs: np.ndarray  # (S, V, N, 2) observations
+    mask: np.ndarray  # (S, V, N) bool
+    ref_node: np.ndarray  # (S,) int
+    view_nodes: np.ndarray  # (S, V) int (padding: the ref node, masked out)
+    R0: np.ndarray  # (K, 3, 3) initial world-to-camera rotations of the nodes
+    t0: np.ndarray  # (K, 3)
+    free: np.ndarray  # (1 + 6 K,) bool: [log f, per node (rotation 3, translation 3)]
+
+
+def _make_problem(stars: Sequence[Star], inits: Sequence[tuple], fix_focal: bool, link: bool):
+    """Chain (see _init_graph) and pad stars; fix each component's gauge (root pose and one
+    scale coordinate). Returns (problem, nodes, kept star indices)."""
+    nodes, R0, t0, refs, view_nodes, views_ok, kept = _init_graph(stars, inits, link)
+    # pad to bucketed shapes: each new (S, V, N) costs a ~10 s XLA compile of the Jacobian, so
+    # problems of similar size (and both stages of one solve) share one; padded stars observe
+    # nothing and touch node 0 only
+    V = view_nodes.shape[1]
+    S = -(-len(kept) // STAR_BUCKET) * STAR_BUCKET
+    N = max(max(len(stars[k].pts) for k in kept), STAR_POINTS)
+    N = -(-N // POINT_BUCKET) * POINT_BUCKET
+    refs = np.r_[refs, np.zeros(S - len(kept), int)]
+    view_nodes = np.concatenate([view_nodes, np.zeros((S - len(kept), V), int)])
+    pts, obs, mask = np.zeros((S, N, 2)), np.zeros((S, V, N, 2)), np.zeros((S, V, N), bool)
+    for s, k in enumerate(kept):
+        v_n, n_n = stars[k].obs.shape[:2]
+        pts[s, :n_n], obs[s, :v_n, :n_n] = stars[k].pts, stars[k].obs
+        mask[s, :v_n, :n_n] = stars[k].mask & views_ok[s, :v_n, None]
+    free = np.ones(1 + 6 * len(nodes), bool)
+    free[0] = not fix_focal
+    comps = np.array([c for _, c in nodes])
+    for c in np.unique(comps):
+        members = np.flatnonzero(comps == c)
+        root = members[0]
+        free[1 + 6 * root: 7 + 6 * root] = False  # the component's frame
+        far = members[np.argmax(np.linalg.norm(t0[members], axis=1))]
+        if np.linalg.norm(t0[far]) > 0:  # the component's scale: its largest translation entry
+            free[4 + 6 * far + int(np.argmax(np.abs(t0[far])))] = False
+    return _Problem(pts, obs, mask, refs, view_nodes, R0, t0, free), nodes, kept
+
+
+def _node_pose(q, R0, t0, xp=np):
+    """Node pose parameters q (..., 6) -> (R (..., 3, 3), t (..., 3)): left rotation update and
+    additive translation update of (R0, t0)."""
+    return rodrigues(q[..., :3], xp) @ R0, t0 + q[..., 3:]
+
+
+def _star_residuals_jax(log_f, q_ref, q_views, R0_ref, t0_ref, R0_views, t0_views, pts, obs,
+                        mask, pp):
+    """One star's residuals (V, N, 2) from log f and the pose parameters of its ref (6) and
+    view (V, 6) nodes: relative poses T_ji = T_j T_i^-1, closed-form depths, reprojection."""
+    R_i, t_i = _node_pose(q_ref, R0_ref, t0_ref, jnp)
+    R_j, t_j = _node_pose(q_views, R0_views, t0_views, jnp)
+    R_ji = R_j @ R_i.T
+    t_ji = t_j - jnp.einsum("vij,j->vi", R_ji, t_i)
+    return _project_star(jnp.exp(log_f), pp, pts, obs, mask, R_ji, t_ji, jnp)[1]
+
+
+def _soft_l1(r2, c):
+    """scipy's soft-L1 loss of squared residuals r2 at scale c: 2 c^2 (sqrt(1 + r2 / c^2) - 1)."""
+    return 2.0 * c * c * (jnp.sqrt(1.0 + r2 / (c * c)) - 1.0)
+
+
+def _star_normal_equations(log_f, q_ref, q_views, *consts_and_c):
+    """IRLS Gauss-Newton blocks of one star over [log f, q_ref (6), q_views (6 V)]:
+    (H (7+6V, 7+6V), g (7+6V,), cost). Soft-L1 as reweighted least squares: each observation
+    (2 residuals) gets the weight rho'(|r|^2) = 1 / sqrt(1 + |r|^2 / c^2)."""
+    *consts, c = consts_and_c
+    r = _star_residuals_jax(log_f, q_ref, q_views, *consts)  # (V, N, 2)
+    d = jax.jacfwd(_star_residuals_jax, argnums=(0, 1, 2))(log_f, q_ref, q_views, *consts)
+    J = jnp.concatenate([d[0].reshape(-1, 1), d[1].reshape(r.size, -1),
+                         d[2].reshape(r.size, -1)], axis=1)  # (V N 2, 7 + 6 V)
+    r2 = jnp.sum(r * r, -1)
+    w = jnp.repeat((1.0 / jnp.sqrt(1.0 + r2 / (c * c))).reshape(-1), 2)  # (V N 2,)
+    Jw = J * w[:, None]
+    return J.T @ Jw, Jw.T @ r.reshape(-1), jnp.sum(_soft_l1(r2, c))
+
+
+_AXES = (None, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)
+_batched_normal_equations = jax.jit(jax.vmap(_star_normal_equations, in_axes=_AXES))
+_batched_residuals = jax.jit(jax.vmap(_star_residuals_jax, in_axes=_AXES[:-1]))
+
+
+class _Evaluator:
+    """Evaluates the padded problem in JAX (float64; construct and call inside
+    ``jax.enable_x64(True)``) from the global parameter vector x = [log f, node params (6 K)]."""
+
+    def __init__(self, prob: _Problem, mask: np.ndarray, pp, loss_scale: float):
+        self.prob = prob
+        f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+        self.consts = (f64(prob.R0[prob.ref_node]), f64(prob.t0[prob.ref_node]),
+                       f64(prob.R0[prob.view_nodes]), f64(prob.t0[prob.view_nodes]),
+                       f64(prob.pts), f64(prob.obs), jnp.asarray(mask), f64(pp))
+        self.c = f64(loss_scale)
+        S, V = prob.view_nodes.shape
+        # global column of each star's block column: [log f, ref node (6), view nodes (6 V)]
+        node_cols = lambda n: 1 + 6 * n[..., None] + np.arange(6)  # noqa: E731
+        self.cols = np.concatenate([np.zeros((S, 1), int), node_cols(prob.ref_node),
+                                    node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)
+
+    @property
+    def n_residuals(self) -> int:
+        """Scalar residuals counted (two per used observation)."""
+        return 2 * int(np.asarray(self.consts[6]).sum())
+
+    def _args(self, x):
+        q = x[1:].reshape(-1, 6)  # gathered in numpy: eager JAX gathers would compile per shape
+        return (jnp.asarray(x[0], jnp.float64), jnp.asarray(q[self.prob.ref_node], jnp.float64),
+                jnp.asarray(q[self.prob.view_nodes], jnp.float64))
+
+    def residuals(self, x) -> np.ndarray:
+        return np.asarray(_batched_residuals(*self._args(x), *self.consts))  # (S, V, N, 2)
+
+    def cost(self, x) -> float:
+        """Soft-L1 cost (same as the normal equations'), from the residuals: one compile less."""
+        r2 = np.sum(self.residuals(x) ** 2, axis=-1)
+        c2 = float(self.c) ** 2
+        return float(np.sum(2.0 * c2 * (np.sqrt(1.0 + r2 / c2) - 1.0)))
+
+    def normal_equations(self, x):
+        """Dense (H, g, cost) over all 1 + 6 K parameters (fixed ones included)."""
+        Hs, gs, costs = (np.asarray(a) for a in
+                         _batched_normal_equations(*self._args(x), *self.consts, self.c))
+        n = x.size
+        H, g = np.zeros((n, n)), np.zeros(n)
+        np.add.at(H, (self.cols[:, :, None], self.cols[:, None, :]), Hs)
+        np.add.at(g, self.cols, gs)
+        return H, g, float(costs.sum())
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """Result of :func:`bundle_adjust_stars`."""
+
+    focal: float
+    nodes: tuple[tuple[int, int], ...]  # (frame, component) of each pose node
+    rotations: np.ndarray  # (K, 3, 3) world-to-camera rotation of each node (its component's frame)
+    translations: np.ndarray  # (K, 3); each component's scale is its own (gauge)
+    star_index: tuple[int, ...]  # input stars that were adjusted
+    inv_depth: list  # per adjusted star (N,) inverse depth of each point along its reference ray
+    rms_px: float  # RMS reprojection residual (px per coordinate) over the used observations
+    n_obs: int  # observations used after outlier trimming
+    sigma_rel: float = float("nan")  # formal standard error of f relative to f (NaN if fixed)
+
+    @property
+    def n_components(self) -> int:
+        return len({c for _, c in self.nodes})
+
+    def relative_pose(self, i: int, j: int) -> np.ndarray | None:
+        """(4, 4) T_ji (camera i -> camera j) when frames i and j share a component."""
+        where = {n: k for k, n in enumerate(self.nodes)}
+        for (frame, comp), k in where.items():
+            if frame == i and (j, comp) in where:
+                l = where[(j, comp)]
+                R = self.rotations[l] @ self.rotations[k].T
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, self.translations[l] - R @ self.translations[k]
+                return T
+        return None
+
+
+def _solve(prob: _Problem, pp, x: np.ndarray, bounds, loss_scale: float, outlier_px: float,
+           max_iters: int):
+    """Two robust LM solves with outlier trimming in between -> (x, mask, sigma_rel, residuals)."""
+    mask = prob.mask
+    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
+        for trim in (False, True):
+            if trim:  # drop gross outliers of the first solve, then solve again from there
+                r = _Evaluator(prob, mask, pp, loss_scale).residuals(x)
+                mask = mask & (np.linalg.norm(r, axis=-1) < outlier_px)
+            ev = _Evaluator(prob, mask, pp, loss_scale)
+            x, sigma = levenberg_marquardt(ev, x, prob.free, bounds, max_iters, BA_FTOL)
+        r = ev.residuals(x)
+    return x, mask, sigma, r
+
+
+def _relative_poses(prob: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per padded star, each view's pose relative to its reference: (S, V, 3, 3), (S, V, 3)."""
+    R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
+    R_i, t_i = R[prob.ref_node], t[prob.ref_node]  # (S, 3, 3), (S, 3)
+    R_ji = R[prob.view_nodes] @ np.swapaxes(R_i, -1, -2)[:, None]
+    return R_ji, t[prob.view_nodes] - np.einsum("svij,sj->svi", R_ji, t_i)
+
+
+def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height: int, *,
+                        fix_focal: bool = False, loss_scale: float = REFINE_LOSS_SCALE_PX,
+                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        focal_range_w: tuple[float, float] = FOCAL_RANGE_W) -> BundleResult:
+    """Bundle adjustment of f (unless fixed) and the absolute poses of all frames of the stars.
+
+    Frames shared by several stars (a star's views are other stars' references or views) have one
+    pose, so the stars' scales and poses must agree: multi-view constraints well beyond those of
+    independent pairs. Point depths are eliminated in closed form (variable projection,
+    :func:`_project_star`), leaving 1 + 6 x (frames) unknowns. Robust soft-L1 loss (scale
+    loss_scale px); in each solve, observations with a residual above outlier_px after a first
+    pass are dropped (the closed-form depths are not robust) and the problem is solved again.
+
+    Two stages: every star is first adjusted on its own (f fixed at focal0, all stars batched in
+    one block-diagonal problem) so that its views' poses and scale ratios agree with all of its
+    tracks; only then are the stars chained into one trajectory and f is freed (chained raw
+    two-view poses start the joint solve in focal0-dependent local minima).
+    """
+    pp = principal_point(width, height)
+    K0 = intrinsics(focal0, width, height)
+    bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
+    log_f0 = float(np.clip(math.log(focal0), *bounds))
+    inits = [_init_star(star, K0) for star in stars]
+    if len(stars) > 1:
+        prob, _, kept = _make_problem(stars, inits, fix_focal=True, link=False)
+        x = np.zeros(prob.free.size)
+        x[0] = log_f0
+        x, _, _, _ = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+        R_ji, t_ji = _relative_poses(prob, x)
+        for s, k in enumerate(kept):
+            v_n = len(stars[k].views)
+            inits[k] = (R_ji[s, :v_n], t_ji[s, :v_n], inits[k][2])
+    prob, nodes, kept = _make_problem(stars, inits, fix_focal, link=True)
+    x = np.zeros(prob.free.size)
+    x[0] = log_f0
+    x, mask, sigma, r = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+    f = focal0 if fix_focal else math.exp(x[0])
+    R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
+    R_ji, t_ji = _relative_poses(prob, x)
+    rhos = [_project_star(f, pp, prob.pts[s], prob.obs[s], mask[s], R_ji[s], t_ji[s])[0]
+            [:len(stars[k].pts)] for s, k in enumerate(kept)]
+    n_obs = int(mask.sum())
+    rms = math.sqrt(float((r ** 2).sum()) / max(n_obs, 1) / 2)
+    return BundleResult(f, tuple(nodes), R, t, tuple(kept), rhos, rms, n_obs, sigma)
+
+
+def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: np.ndarray,
+                        K: np.ndarray, *, fix_focal: bool = True, fixed_frames: Sequence[int] = (),
+                        return_structure: bool = False,
+                        loss_scale: float = REFINE_LOSS_SCALE_PX,
+                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        focal_range_w: tuple[float, float] = FOCAL_RANGE_W):
+    """Bundle adjustment of the world-to-camera poses w2c0 (F, 4, 4) of frames ``frame_ids``
+    (and of f unless fixed) from stars over those frames, starting from the given poses.
+
+    The gauge is the first frame's pose and the largest translation coordinate of the frame
+    furthest from it (so the scale stays that of w2c0). K may have fx != fy and any principal
+    point: pixel rows are rescaled by fx / fy so that one focal describes both axes.
+    fixed_frames: frames whose poses are held (e.g. keyframes adjusted before, when the other
+    frames are added: each then gets a motion-only solve against them).
+    Returns (w2c (F, 4, 4), K (3, 3), rms px, observations used), plus with return_structure a
+    list of (reference frame, pts (N, 2), depth (N,) in the reference camera, usable (N,)) per star.
+    """
+    w2c0 = np.asarray(w2c0, np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    node = {int(f): k for k, f in enumerate(frame_ids)}
+    kept = [s for s in stars if s.ref in node and all(v in node for v in s.views)]
+    if not kept:
+        raise InputError("bundle adjustment: no star over the given frames")
+    V = max(len(s.views) for s in kept)
+    S = -(-len(kept) // STAR_BUCKET) * STAR_BUCKET
+    N = -(-max(max(len(s.pts) for s in kept), STAR_POINTS) // POINT_BUCKET) * POINT_BUCKET
+    pts, obs, mask = np.zeros((S, N, 2)), np.zeros((S, V, N, 2)), np.zeros((S, V, N), bool)
+    refs, view_nodes = np.zeros(S, int), np.zeros((S, V), int)
+    ry = fx / fy
+    for s, star in enumerate(kept):
+        n_pts, n_v = len(star.pts), len(star.views)
+        p = star.pts.copy()
+        p[:, 1] = cy + (p[:, 1] - cy) * ry
+        o = star.obs.copy()
+        o[..., 1] = cy + (o[..., 1] - cy) * ry
+        pts[s, :n_pts], obs[s, :n_v, :n_pts], mask[s, :n_v, :n_pts] = p, o, star.mask
+        refs[s] = node[star.ref]
+        view_nodes[s] = [node[v] for v in star.views] + [node[star.ref]] * (V - n_v)
+    R0, t0 = w2c0[:, :3, :3], w2c0[:, :3, 3]
+    free = np.ones(1 + 6 * len(frame_ids), bool)
+    free[0] = not fix_focal
+    free[1:7] = False
+    rel = t0 - np.einsum("kij,j->ki", R0 @ R0[0].T, t0[0])  # translation relative to frame 0
+    far = int(np.argmax(np.linalg.norm(rel, axis=1)))
+    for f in fixed_frames:
+        if int(f) in node:
+            free[1 + 6 * node[int(f)]: 7 + 6 * node[int(f)]] = False
+    if far != 0 and not fixed_frames:
+        free[4 + 6 * far + int(np.argmax(np.abs(t0[far])))] = False
+    prob = _Problem(pts, obs, mask, refs, view_nodes, R0, t0, free)
+    width = 2 * cx + 1
+    bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
+    x = np.zeros(free.size)
+    x[0] = math.log(fx)
+    x, used, _, r = _solve(prob, (cx, cy), x, bounds, loss_scale, outlier_px, max_iters)
+    R, t = _node_pose(x[1:].reshape(-1, 6), R0, t0)
+    w2c = np.tile(np.eye(4), (len(frame_ids), 1, 1))
+    w2c[:, :3, :3], w2c[:, :3, 3] = R, t
+    f = math.exp(x[0])
+    K_new = np.array([[f, 0, cx], [0, f / ry, cy], [0, 0, 1.0]])
+    n_obs = int(used.sum())
+    rms = math.sqrt(float((r ** 2).sum()) / max(n_obs, 1) / 2)
+    if not return_structure:
+        return w2c, K_new, rms, n_obs
+    # the adjusted structure: each star's points with their depth in the reference camera (the
+    # rescaled rows describe the same rays, so z is the physical depth)
+    R_ji, t_ji = _relative_poses(prob, x)
+    structure = []
+    for s_i, star in enumerate(kept):
+        n_pts = len(star.pts)
+        rho, _ = _project_star(f, (cx, cy), pts[s_i], obs[s_i], used[s_i], R_ji[s_i], t_ji[s_i])
+        rho = rho[:n_pts]
+        good = used[s_i, :, :n_pts].any(0) & (rho > RHO_MIN)
+        structure.append((star.ref, star.pts, np.where(good, 1.0 / np.maximum(rho, RHO_MIN), 0.0), good))
+    return w2c, K_new, rms, n_obs, structure

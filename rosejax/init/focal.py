@@ -1,0 +1,249 @@
+"""Focal self-calibration of one camera from frame pairs of a video.
+
+No depth/pose network exists offline (MODELS.md), so the paper's coarse initialisation (CUT3R +
+PromptDA) is replaced by classic geometry on dense DIS flow, and the focal is calibrated first
+(:func:`estimate_focal`). Model: principal point at the image centre, square pixels, zero skew,
+one focal f for the whole video (:func:`rosejax.geometry.epipolar.intrinsics`).
+
+Frame pairs (i, i + gap) share reference frames: all pairs of one reference form a *star* of
+direct-flow tracks (:mod:`rosejax.backend.tracks`). (a) For each pair a RANSAC fundamental
+matrix F is fitted to confident flow correspondences (:mod:`rosejax.geometry.epipolar`); with
+the right f, ``E = K^T F K`` has two equal singular values, so the Mendonca-Cipolla cost
+``(s1 - s2) / s1`` summed over the wide pairs (each capped, so one bad F cannot dominate) is
+minimised over a log grid of f in [0.3, 3] x width and refined by a bounded Brent search
+(:func:`focal_from_fundamentals`). (b) That seeds a bundle adjustment of f and the poses of all
+frames on the reprojection errors of all tracks (:func:`rosejax.backend.ba.bundle_adjust_stars`):
+frames shared between stars tie them into one trajectory, and the multi-view constraints fix f
+far better than the pairs' F. Pairs are rejected (:func:`pair_rejection`) when they have too few
+inliers or no parallax (a homography explains the flow: pure rotation or a plane); pairs with
+little median flow still join as extra views of a star whose reference has a wide pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import scipy.optimize
+
+from rosejax.backend.ba import FOCAL_RANGE_W, BundleResult, bundle_adjust_stars
+from rosejax.backend.tracks import (STAR_POINTS, PairGeometry, Star, build_stars, pair_geometry,
+                                    pair_observations)
+from rosejax.core.constants import REFERENCE_WIDTH
+from rosejax.errors import InputError
+from rosejax.frontend import flow as flowmod
+from rosejax.geometry import epipolar
+from rosejax.geometry.epipolar import intrinsics, principal_point
+
+# --- focal search ----------------------------------------------------------------------------
+#: log-spaced grid points of the 1D search (about 1.2 % apart: Brent refines within a cell).
+#: Fixed: fine enough that the best cell holds the minimum, whatever the scene
+FOCAL_GRID: int = 200
+#: cap on one pair's Mendonca-Cipolla cost: a badly conditioned F adds at most this to the sum.
+#: Fixed: a robustness bound on the cost itself (good pairs stay far below it)
+MC_COST_CAP: float = 0.05
+
+# --- pair selection --------------------------------------------------------------------------
+#: median flow (px at REFERENCE_WIDTH wide, scaled with the width) a pair needs: with DIS
+#: MEDIUM's ~0.2 px error, 12.5 px of motion keeps the epipolar geometry well conditioned.
+#: Fixed: a property of DIS's error, not of the scene
+MIN_MEDIAN_FLOW: float = 12.5
+#: median residual (px at REFERENCE_WIDTH wide, scaled with the width) of the RANSAC homography
+#: on the F inliers below which a pair counts as pure rotation / planar (no parallax: F, focal
+#: and depth are undetermined). Fixed: a few times DIS's error, not a property of the scene
+MIN_HOMOGRAPHY_PARALLAX: float = 1.0
+#: fewest F inliers a pair needs to take part in focal estimation / initialisation. Fixed: the
+#: fewest that condition F (8 unknowns) and a median depth reliably
+MIN_INLIERS: int = 150
+#: default pairs of estimate_focal: (i, i + gap) for every AUTO_PAIR_STRIDE-th frame i. Gaps are
+#: multiples of the stride, so the views of one star are the references of others and the bundle
+#: adjustment ties them into one trajectory per residue class; 4-16 frames at ~30 Hz span
+#: short (rotation-dominated, still informative about f) to wide baselines; stride 2 keeps f
+#: markedly tighter than stride 4. Fixed: they follow the video rate, not the scene
+AUTO_PAIR_GAPS: tuple[int, ...] = (4, 8, 16)
+AUTO_PAIR_STRIDE: int = 2
+
+
+# --- Mendonca-Cipolla focal from fundamental matrices ----------------------------------------
+
+
+def essential_cost(Fs: np.ndarray, focals: np.ndarray, pp: tuple[float, float]) -> np.ndarray:
+    """Mendonca-Cipolla cost (s1 - s2) / s1 of E = K^T F K.
+
+    Fs (P, 3, 3), focals (G,) -> (P, G) costs in [0, 1]; 0 when E is an exact essential matrix.
+    """
+    Fs = np.asarray(Fs, np.float64).reshape(-1, 3, 3)
+    focals = np.atleast_1d(np.asarray(focals, np.float64))
+    K = np.zeros((focals.size, 3, 3))
+    K[:, 0, 0] = K[:, 1, 1] = focals
+    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = pp[0], pp[1], 1.0
+    E = np.einsum("gji,pjk,gkl->pgil", K, Fs, K)  # (P, G, 3, 3) K^T F K
+    s = np.linalg.svd(E, compute_uv=False)  # (P, G, 3) descending
+    return (s[..., 0] - s[..., 1]) / np.maximum(s[..., 0], 1e-300)
+
+
+def focal_from_fundamentals(Fs: np.ndarray, width: int, height: int,
+                            weights: np.ndarray | None = None,
+                            focal_range_w: tuple[float, float] = FOCAL_RANGE_W,
+                            cost_cap: float = MC_COST_CAP) -> tuple[float, np.ndarray]:
+    """Robust Mendonca-Cipolla focal of P fundamental matrices (P, 3, 3) of one camera.
+
+    Minimises sum_p w_p min(cost_p(f), cost_cap) over a log grid of f in focal_range_w x width,
+    then refines with a bounded Brent search in the best grid cell's neighbourhood.
+    Returns (focal, per-pair grid argmin (P,)), the latter for diagnostics.
+    """
+    Fs = np.asarray(Fs, np.float64).reshape(-1, 3, 3)
+    w = np.ones(len(Fs)) if weights is None else np.asarray(weights, np.float64)
+    pp = principal_point(width, height)
+    grid = np.geomspace(focal_range_w[0] * width, focal_range_w[1] * width, FOCAL_GRID)
+
+    def total(f: float | np.ndarray) -> np.ndarray:
+        return (w[:, None] * np.minimum(essential_cost(Fs, f, pp), cost_cap)).sum(0)
+
+    curve = total(grid)
+    k = int(np.argmin(curve))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, FOCAL_GRID - 1)]
+    res = scipy.optimize.minimize_scalar(lambda f: float(total(f)[0]), bounds=(lo, hi),
+                                         method="bounded", options={"xatol": 1e-3})
+    focal = float(res.x) if res.fun <= curve[k] else float(grid[k])
+    per_pair = grid[np.argmin(essential_cost(Fs, grid, pp), axis=1)]
+    return focal, per_pair
+
+
+# --- pair selection ---------------------------------------------------------------------------
+
+
+def pair_rejection(geo: PairGeometry, width: int, min_median_flow: float = MIN_MEDIAN_FLOW,
+                   require_flow: bool = True) -> str | None:
+    """Why a pair cannot initialise depth / seed the focal (None when it can).
+
+    require_flow=False skips the median-flow test: such a pair still serves as an extra view in
+    the bundle adjustment, where its pose is pinned by wider pairs and its (mostly rotational)
+    flow still constrains f. min_median_flow is in px at REFERENCE_WIDTH wide (scaled with width).
+    """
+    s = width / REFERENCE_WIDTH
+    n_inl = int(geo.fundamental.inliers.sum())
+    if n_inl < MIN_INLIERS:
+        return f"{n_inl} F inliers (< {MIN_INLIERS})"
+    if require_flow and geo.median_flow < min_median_flow * s:
+        return f"median flow {geo.median_flow:.1f} px (< {min_median_flow * s:.1f})"
+    if geo.homography_parallax < MIN_HOMOGRAPHY_PARALLAX * s:
+        return (f"homography explains the flow to {geo.homography_parallax:.2f} px "
+                f"(< {MIN_HOMOGRAPHY_PARALLAX * s:.2f}): pure rotation or planar scene")
+    return None
+
+
+def auto_pairs(n_frames: int, gaps: Sequence[int] = AUTO_PAIR_GAPS,
+               stride: int = AUTO_PAIR_STRIDE) -> list[tuple[int, int]]:
+    """Pairs (i, i + gap) for i every ``stride`` frames and each gap, within n_frames."""
+    return [(i, i + g) for i in range(0, n_frames, stride) for g in gaps if i + g < n_frames]
+
+
+# --- focal estimation ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """Result of :func:`estimate_focal` (focal in pixels at the frames' resolution)."""
+
+    focal: float  # bundle-adjusted; == focal_mc when refine=False
+    focal_mc: float  # robust Mendonca-Cipolla estimate (the bundle adjustment's start)
+    width: int
+    height: int
+    pairs: tuple[tuple[int, int], ...]  # pairs used
+    per_pair_focal: np.ndarray  # (P,) each wide pair's own Mendonca-Cipolla argmin (diagnostic)
+    rejected: dict = field(default_factory=dict)  # pair -> reason
+    bundle: BundleResult | None = None
+    stars: tuple[Star, ...] = ()
+
+    @property
+    def K(self) -> np.ndarray:
+        return intrinsics(self.focal, self.width, self.height)
+
+    @property
+    def rms_px(self) -> float:
+        return self.bundle.rms_px if self.bundle is not None else float("nan")
+
+    def relative_poses(self) -> dict:
+        """{(i, j): (4, 4) T_ji with unit translation} of the used pairs, from the bundle
+        adjustment (pairs whose frames ended in different components are left out)."""
+        out = {}
+        if self.bundle is None:
+            return out
+        for i, j in self.pairs:
+            T = self.bundle.relative_pose(i, j)
+            if T is not None and np.linalg.norm(T[:3, 3]) > 0:
+                T[:3, 3] /= np.linalg.norm(T[:3, 3])
+                out[(i, j)] = T
+        return out
+
+
+def focal_from_stars(stars: Sequence[Star], width: int, height: int, *,
+                     Fs: np.ndarray | None = None, refine: bool = True,
+                     ) -> tuple[float, float, np.ndarray, BundleResult | None]:
+    """Focal of one camera from stars: Mendonca-Cipolla on the fundamental matrices Fs (P, 3, 3)
+    (default: every view's), then (refine) the bundle adjustment from there.
+    Returns (focal, focal_mc, per-pair MC argmin, bundle)."""
+    if not stars:
+        raise InputError("focal estimation: no usable frame pairs")
+    Fs = np.concatenate([s.Fs for s in stars]) if Fs is None else np.asarray(Fs)
+    f_mc, per_pair = focal_from_fundamentals(Fs, width, height)
+    if not refine:
+        return f_mc, f_mc, per_pair, None
+    ba = bundle_adjust_stars(stars, f_mc, width, height)
+    return ba.focal, f_mc, per_pair, ba
+
+
+def estimate_focal(frames: Sequence[np.ndarray], pairs: Sequence[tuple[int, int]] | None = None, *,
+                   preset: str = flowmod.DEFAULT_PRESET, refine: bool = True,
+                   min_median_flow: float = MIN_MEDIAN_FLOW,
+                   max_points_per_star: int = STAR_POINTS,
+                   seed: int = epipolar.RNG_SEED) -> FocalEstimate:
+    """Self-calibrate one focal length (px) from frame pairs of a video.
+
+    frames: RGB (H, W, 3) uint8 images of one size; pairs: (i, j) indices into frames, default
+    :func:`auto_pairs`. Pairs sharing a first index form a star (multi-view tracks); stars that
+    share frames are tied together in the bundle adjustment. Pairs with enough median flow and
+    parallax ("wide") seed the Mendonca-Cipolla estimate and the stars; pairs that only lack
+    median flow join as extra views; the rest are rejected (reasons in the result). InputError
+    when no wide pair is left.
+    """
+    if len(frames) < 2:
+        raise InputError("frames: need at least 2 images to estimate a focal length, "
+                         f"got {len(frames)}")
+    height, width = np.asarray(frames[0]).shape[:2]
+    pairs = auto_pairs(len(frames)) if pairs is None else [tuple(map(int, p)) for p in pairs]
+    dis = flowmod.make_dis(preset)
+    observations, rejected, wide = {}, {}, set()
+    for i, j in pairs:
+        if not (0 <= i < len(frames) and 0 <= j < len(frames)) or i == j:
+            raise InputError(f"pairs: ({i}, {j}) is not a pair of distinct indices below "
+                             f"{len(frames)}")
+        try:
+            geo = pair_geometry(frames[i], frames[j], (i, j), preset=preset, dis=dis)
+        except InputError as err:  # too few confident correspondences / RANSAC failure
+            rejected[(i, j)] = str(err)
+            continue
+        why = pair_rejection(geo, width, min_median_flow, require_flow=False)
+        if why is not None:
+            rejected[(i, j)] = why
+            continue
+        if pair_rejection(geo, width, min_median_flow) is None:
+            wide.add((i, j))
+        # keep only the grid observations: the dense flows of ~100 pairs would not fit in memory
+        observations[(i, j)] = (*pair_observations(geo), geo.fundamental.F)
+    if not wide:
+        detail = "; ".join(f"{p}: {r}" for p, r in list(rejected.items())[:4])
+        raise InputError("estimate_focal: no frame pair has enough parallax and inliers "
+                         f"({detail})")
+    wide_refs = {i for i, _ in wide}
+    for p in sorted(observations):
+        if p[0] not in wide_refs:
+            rejected[p] = "its first frame has no pair with enough median flow"
+            del observations[p]
+    stars = build_stars(observations, max_points_per_star, seed, wide=wide)
+    Fs = np.stack([observations[p][3] for p in sorted(wide)])
+    f, f_mc, per_pair, ba = focal_from_stars(stars, width, height, Fs=Fs, refine=refine)
+    used = tuple(sorted(observations))
+    return FocalEstimate(f, f_mc, width, height, used, per_pair, rejected, ba, tuple(stars))

@@ -1,0 +1,95 @@
+"""What a run returns: the final renders at the keyframes and the :class:`RunResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rosejax.core.state import GaussianPool
+from rosejax.core.types import Camera
+from rosejax.io import Sequence, Trajectory
+from rosejax.pipeline.context import Context
+from rosejax.pipeline.records import RunState, invert
+from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+
+
+@dataclass
+class RunResult:
+    sequence: Sequence
+    camera: Camera  # at the working resolution, refined
+    trajectory: Trajectory  # every frame that was read, camera-to-world
+    frame_ok: np.ndarray  # (N,) bool: frame read and tracked
+    keyframes: list[int]
+    pool: GaussianPool
+    kf_depths: np.ndarray  # (K, H, W) rendered depth of the final map at each keyframe
+    kf_c2w: np.ndarray  # (K, 4, 4)
+    mode: str  # monocular / RGB-D / depth prior
+    focal_source: str
+    timings: dict = field(default_factory=dict)
+    log_lines: list = field(default_factory=list)
+    masks: dict = field(default_factory=dict)  # frame index -> (H, W) bool dynamic (working res)
+    capacity: int = 0
+    failures: list = field(default_factory=list)
+    #: per-frame milliseconds: flow + PnP, motion mask, semantic features, tracking steps, keyframe steps
+    frame_ms: dict = field(default_factory=dict)
+    #: per-frame motion-mask statistics (fraction dynamic, evidence, track, I*, ms)
+    mask_log: list = field(default_factory=list)
+    #: (H, W, 3) uint8 PCA picture of the rendered semantic features at each keyframe
+    semantics: list = field(default_factory=list)
+    feature_provider: str = "off"
+
+
+def feature_pictures(feats: list[np.ndarray], n_sample: int = 20000, seed: int = 0) -> list[np.ndarray]:
+    """(H, W, d) feature maps -> (H, W, 3) uint8 pictures: one PCA (3 components, fitted on a
+    sample of all maps) so that colours are comparable across keyframes; 1-99 % range."""
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([f.reshape(-1, f.shape[-1]) for f in feats])
+    x = x[np.isfinite(x).all(1)]
+    sample = x[rng.choice(len(x), min(n_sample, len(x)), replace=False)] if len(x) else np.zeros((1, feats[0].shape[-1]))
+    mean = sample.mean(0)
+    _, _, vt = np.linalg.svd(sample - mean, full_matrices=False)
+    comp = vt[:3].T
+    proj = (sample - mean) @ comp
+    lo, hi = np.percentile(proj, 1, axis=0), np.percentile(proj, 99, axis=0)
+    out = []
+    for f in feats:
+        p = (np.nan_to_num(f.reshape(-1, f.shape[-1])) - mean) @ comp
+        p = np.clip((p - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+        if p.shape[1] < 3:
+            p = np.pad(p, ((0, 0), (0, 3 - p.shape[1])))
+        out.append((p.reshape(f.shape[0], f.shape[1], 3) * 255).astype(np.uint8))
+    return out
+
+
+def keyframe_renders(s: RunState) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The final map's depth (0 where alpha <= 0.5) and semantic features at every keyframe."""
+    cam, pool = s.camera, s.pool
+    poses = [jnp.asarray(invert(c), jnp.float32) for c in s.kf_c2w()]
+    cap = capacity_for(max(int(required_capacity(pool.renderable(T, cam), T, cam)) for T in poses))
+    rend = jax.jit(lambda T: render_with_capacity(pool.renderable(T, cam), T, cam, capacity=cap))
+    depths, feats = [], []
+    for T in poses:
+        o = rend(T)
+        a = np.asarray(o.alpha)
+        depths.append(np.where(a > 0.5, np.asarray(o.depth) / np.maximum(a, 1e-6), 0.0))
+        if s.semantic is not None:
+            feats.append(np.asarray(o.features, np.float32) / np.maximum(a, 1e-6)[..., None])
+    return np.stack(depths), feats
+
+
+def run_result(ctx: Context, s: RunState) -> RunResult:
+    """The run's result: trajectory, map, masks, the final renders, timings."""
+    import time
+
+    kf_depths, kf_feats = keyframe_renders(s)
+    ctx.log.timings["total"] = time.perf_counter() - ctx.t_start
+    ok = s.poses.ok
+    return RunResult(sequence=ctx.seq, camera=s.camera, trajectory=Trajectory(ctx.seq.timestamps[ok], s.poses.c2w[ok]),
+                     frame_ok=ok, keyframes=s.keyframes.frames, pool=s.pool, kf_depths=kf_depths, kf_c2w=s.kf_c2w(),
+                     mode=ctx.mode, focal_source=s.focal_source, timings=ctx.log.timings, capacity=s.capacity,
+                     failures=list(s.front.failures), frame_ms=ctx.log.frame_ms, masks=s.masks,
+                     mask_log=list(s.mask_log), semantics=feature_pictures(kf_feats) if kf_feats else [],
+                     feature_provider=s.semantic[0].name if s.semantic is not None else "off")
