@@ -66,9 +66,18 @@ def sequence(case: str, tree: Path, work: Path) -> Path:
     return seq
 
 
-def run(tree: Path, seq: Path, out: Path) -> Path:
+def run(tree: Path, seq: Path, out: Path, preimport: str | None = None) -> Path:
+    """``python -m rosejax.run SEQ`` with ``tree``'s code; ``preimport``: modules imported before
+    rosejax.run (comma-separated), to give two versions the same import order (see --preimport)."""
     if not (out / "metrics.json").exists():
-        _sh([sys.executable, "-m", "rosejax.run", str(seq), "--out", str(out), "--quiet"], cwd=tree, env=_env(tree))
+        args = [str(seq), "--out", str(out), "--quiet"]
+        if preimport:
+            code = "".join(f"import {m}; " for m in preimport.split(",")) + \
+                "import sys; from rosejax.run import main; sys.exit(main(sys.argv[1:]))"
+            cmd = [sys.executable, "-c", code] + args
+        else:
+            cmd = [sys.executable, "-m", "rosejax.run"] + args
+        _sh(cmd, cwd=tree, env=_env(tree))
     return out
 
 
@@ -132,6 +141,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=None, help="folder for worktrees, sequences and runs (kept)")
     ap.add_argument("--cases", default="demo,walker")
     ap.add_argument("--compare", nargs=2, metavar="RUN", help="compare two existing run folders")
+    ap.add_argument("--before-preimport", default=None, metavar="MODULES",
+                    help="modules the `before` run imports first (28763c9 gives other numbers when rosejax.masks is "
+                         "imported before rosejax.run: pass rosejax.masks to compare with today's import order)")
     args = ap.parse_args(argv)
     if args.compare:
         r = compare(Path(args.compare[0]), Path(args.compare[1]))
@@ -145,7 +157,8 @@ def main(argv=None) -> int:
     fails = 0
     for case in args.cases.split(","):
         seq = sequence(case, before, work)
-        a = run(before, seq, work / f"run-{case}-before")
+        a = run(before, seq, work / f"run-{case}-before{'-pre' if args.before_preimport else ''}",
+                args.before_preimport)
         b = run(after, seq, work / f"run-{case}-after")
         r = compare(a, b)
         report(case, r)

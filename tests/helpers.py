@@ -61,7 +61,7 @@ def _weighted_l1(pred, target, w):
     return weighted_l1(pred, target, w)
 
 
-def _mapping_loss(g, w2c, rgb, depth, static, camera: Camera, capacity: int, w_depth: float):
+def mapping_loss(g, w2c, rgb, depth, static, camera: Camera, capacity: int, w_depth: float):
     out = render_with_capacity(g, w2c, camera, capacity=capacity)
     l_color = _weighted_l1(out.color, rgb, static)
     l_depth = _weighted_l1(out.depth, depth, static * (depth > 0))
@@ -82,7 +82,7 @@ def fit_map(g: Gaussians, views, camera: Camera, iters: int, cfg: MapFitConfig =
     def make_step(capacity):
         @jax.jit
         def step(g, state, w2c, rgb, depth, static):
-            (loss, overflow), grads = jax.value_and_grad(_mapping_loss, has_aux=True)(
+            (loss, overflow), grads = jax.value_and_grad(mapping_loss, has_aux=True)(
                 g, w2c, rgb, depth, static, camera, capacity, cfg.w_depth)
             updates, state = opt.update(grads, state, g)
             return optax.apply_updates(g, updates), state, loss, overflow

@@ -236,7 +236,7 @@ def spawn(pool: GaussianPool, camera: Camera, w2c, rgb, depth, confidence, stati
     return insert_gaussians(pool, cand, n_new, anchor), n_new, out.overflow
 
 
-class _View(eqx.Module):
+class RingView(eqx.Module):
     """One ring slot, as the mapping loss reads it."""
 
     w2c: Float[Array, "4 4"]
@@ -248,12 +248,12 @@ class _View(eqx.Module):
     occluded: Float[Array, "H W"]
 
 
-def _view(ring: KeyframeRing, k) -> _View:
-    return _View(ring.w2c[k], ring.images[k], ring.depths[k], ring.confidences[k],
+def _view(ring: KeyframeRing, k) -> RingView:
+    return RingView(ring.w2c[k], ring.images[k], ring.depths[k], ring.confidences[k],
                  (~ring.masks[k]).astype(jnp.float32), ring.features[k], ring.occluded[k].astype(jnp.float32))
 
 
-def _mapping_loss(gaussians: Gaussians, active, camera: Camera, view: _View, prev_w2c, prev_static, do_sc,
+def mapping_loss(gaussians: Gaussians, active, camera: Camera, view: RingView, prev_w2c, prev_static, do_sc,
                   params: StepParams):
     """Paper Eq. 13 on one ring keyframe (see the module doc). ``prev_*``: the previous ring
     keyframe j of L_sc, used when ``do_sc``. Returns (loss, overflow)."""
@@ -299,7 +299,7 @@ def map_iterations(pool: GaussianPool, ring: KeyframeRing, camera: Camera, n_ite
     newest = (ring.head - 1) % ring.size
     gain = params.occ_gain if params.occlusion_aware else 0.0
     p_other = slot_weights(ring.frame_ids, ring.occluded_area, camera.width * camera.height, gain)
-    grad_fn = jax.value_and_grad(_mapping_loss, has_aux=True)
+    grad_fn = jax.value_and_grad(mapping_loss, has_aux=True)
 
     def body(i, carry):
         g, opt_state, _, overflow = carry

@@ -80,7 +80,7 @@ def transfer_pixels(uv_i: Float[Array, "... 2"], depth_i: Float[Array, "..."],
 
     ``project(transform(T_ji, backproject(uv_i, depth_i, K_i)), K_j)``, written out per component:
     the stacked (..., 3) intermediates made XLA's CPU code ~2x slower on dense images (measured:
-    the masks' rigid residual of 5 flows at 320x240, see tests/test_warp.py for the equality)."""
+    the masks' rigid residual of 5 flows at 320x240, see tests/geometry/test_geometry.py for the equality)."""
     u, v, d = uv_i[..., 0], uv_i[..., 1], depth_i
     y = (v - K_i[1, 2]) / K_i[1, 1]
     x = (u - K_i[0, 2] - K_i[0, 1] * y) / K_i[0, 0]

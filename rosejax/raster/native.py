@@ -111,7 +111,7 @@ def set_isa(isa: str) -> str:
     return _ISAS[_LIB.rj_set_isa(_ISAS.index(isa))]
 
 
-def _set_threads(n: int) -> None:
+def set_threads(n: int) -> None:
     """OpenMP threads of the native calls made from the calling thread (tests only: the
     callbacks of jitted code run on XLA's threads, which OMP_NUM_THREADS governs)."""
     _LIB.rj_set_num_threads(int(n))
@@ -145,7 +145,7 @@ def _check(rc: int, what: str) -> None:
         raise RuntimeError(f"native {what}: {reason}")
 
 
-def _fwd_host(means2d, conics, opac, values, ids, start, count, *, width, height):
+def fwd_host(means2d, conics, opac, values, ids, start, count, *, width, height):
     args, keep = _scene_args(means2d, conics, opac, values, ids, start, count, width, height)
     ch = keep[3].shape[1]
     acc = np.empty((height, width, ch), np.float32)
@@ -154,7 +154,7 @@ def _fwd_host(means2d, conics, opac, values, ids, start, count, *, width, height
     return acc, t_final
 
 
-def _bwd_host(means2d, conics, opac, values, ids, start, count, acc, t_final, g_acc, g_t, *, width, height):
+def bwd_host(means2d, conics, opac, values, ids, start, count, acc, t_final, g_acc, g_t, *, width, height):
     args, keep = _scene_args(means2d, conics, opac, values, ids, start, count, width, height)
     n, ch = keep[3].shape
     extra = (_f32(acc), _f32(t_final), _f32(g_acc), _f32(g_t))
@@ -165,7 +165,7 @@ def _bwd_host(means2d, conics, opac, values, ids, start, count, acc, t_final, g_
     return out
 
 
-def _bin_host(x0, y0, w, h, depths, *, ntx, n_tiles, capacity, threads=0):
+def bin_host(x0, y0, w, h, depths, *, ntx, n_tiles, capacity, threads=0):
     x0, y0, w, h, depths = _i32(x0), _i32(y0), _i32(w), _i32(h), _f32(depths)
     ids = np.empty(capacity, np.int32)
     start = np.empty(n_tiles, np.int32)
@@ -192,7 +192,7 @@ def bin_native(means2d, depths, extent, visible, width: int, height: int, capaci
     x0, y0, w, h = tile_ranges(means2d, extent, visible, width, height)
     shapes = (jax.ShapeDtypeStruct((capacity,), jnp.int32), jax.ShapeDtypeStruct((n_tiles,), jnp.int32),
               jax.ShapeDtypeStruct((n_tiles,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
-    fn = functools.partial(_bin_host, ntx=ntx, n_tiles=n_tiles, capacity=capacity)
+    fn = functools.partial(bin_host, ntx=ntx, n_tiles=n_tiles, capacity=capacity)
     ids, start, count, total = jax.pure_callback(
         fn, shapes, x0, y0, w, h, jax.lax.stop_gradient(depths), vmap_method="sequential")
     return TileBins(ids, start, count, total)
@@ -215,7 +215,7 @@ def _fwd_call(means2d, conics, opac, values, bins: TileBins, width: int, height:
     ch = values.shape[1]
     shapes = (jax.ShapeDtypeStruct((height, width, ch), jnp.float32),
               jax.ShapeDtypeStruct((height, width), jnp.float32))
-    fn = functools.partial(_fwd_host, width=width, height=height)
+    fn = functools.partial(fwd_host, width=width, height=height)
     return jax.pure_callback(fn, shapes, means2d, conics, opac, values, bins.gaussian_ids, bins.tile_start,
                              bins.tile_count, vmap_method="sequential")
 
@@ -236,7 +236,7 @@ def _composite_bwd(width, height, res, cts):
     n, ch = values.shape
     shapes = (jax.ShapeDtypeStruct((n, 2), jnp.float32), jax.ShapeDtypeStruct((n, 3), jnp.float32),
               jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((n, ch), jnp.float32))
-    fn = functools.partial(_bwd_host, width=width, height=height)
+    fn = functools.partial(bwd_host, width=width, height=height)
     gm, gc, go, gv = jax.pure_callback(
         fn, shapes, means2d, conics, opac, values, bins.gaussian_ids, bins.tile_start, bins.tile_count,
         acc, t_final, jnp.asarray(g_acc, jnp.float32), jnp.asarray(g_t, jnp.float32), vmap_method="sequential")

@@ -106,7 +106,7 @@ def bin_gaussians_xla(means2d, depths, extent, visible, width: int, height: int,
     )
 
 
-def _bin_numpy(x0, y0, w, h, depths, ntx: int, n_tiles: int, capacity: int):
+def bin_reference(x0, y0, w, h, depths, ntx: int, n_tiles: int, capacity: int):
     """The binning of ``bin_gaussians_xla`` in numpy: same slots, same order, same outputs."""
     n = len(depths)
     order = np.argsort(depths, kind="stable").astype(np.int64)
@@ -135,7 +135,7 @@ def bin_gaussians_host(means2d, depths, extent, visible, width: int, height: int
     x0, y0, w, h = tile_ranges(means2d, extent, visible, width, height)
     shapes = (jax.ShapeDtypeStruct((capacity,), jnp.int32), jax.ShapeDtypeStruct((n_tiles,), jnp.int32),
               jax.ShapeDtypeStruct((n_tiles,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
-    fn = lambda *a: _bin_numpy(*(np.asarray(x) for x in a), ntx, n_tiles, capacity)  # noqa: E731
+    fn = lambda *a: bin_reference(*(np.asarray(x) for x in a), ntx, n_tiles, capacity)  # noqa: E731
     ids, start, count, total = jax.pure_callback(
         fn, shapes, x0, y0, w, h, jax.lax.stop_gradient(depths), vmap_method="sequential")
     return TileBins(ids, start, count, total)

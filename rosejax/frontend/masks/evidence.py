@@ -11,7 +11,7 @@ smears a mover's motion onto its static neighbours, whose colour still agrees). 
 votes on textured pixels then make the frame's evidence (:func:`frame_evidence`).
 
 Pure JAX (jitted) kernels with slow ``*_reference`` twins beside them (compared in
-tests/test_masks.py); the host parts (OpenCV flow, RANSAC) are :func:`reference_evidence`.
+tests/frontend/test_masks.py); the host parts (OpenCV flow, RANSAC) are :func:`reference_evidence`.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ from rosejax.frontend import flow
 from rosejax.geometry import epipolar, warp
 from rosejax.init import focal, triangulate, twoview
 
-TEDDY = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_teddy"
+TEDDY = Path(__file__).resolve().parents[3] / "shared" / "data" / "tum_fr3_teddy"
 
 
 def f32(a):

@@ -21,7 +21,7 @@ from rosejax.io import (BONN_CALIBRATION, BONN_T_M, BONN_T_ROS, Calibration, Tra
                         write_calibration_json, write_tum_trajectory)
 from rosejax.io.datasets import TUM_CALIBRATIONS, WILD_SLAM_MOCAP_CALIBRATIONS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data"
 TEDDY = DATA / "tum_fr3_teddy"
 WALKER = DATA / "teddy_walker_dev"

@@ -348,17 +348,17 @@ def test_new_terms_vanish_without_features_and_movers():
 
 
 def test_mapping_loss_adds_l_sc_with_gradients_through_the_chosen_renders(two_views):
-    from rosejax.core.step import StepParams, _mapping_loss, _View
+    from rosejax.core.step import StepParams, mapping_loss, RingView
 
     cam, g, w2c_t, w2c_j, out_t, _ = two_views
     ones = jnp.ones((21, 33))
-    view = _View(w2c_t, out_t.color, out_t.depth, ones, ones, out_t.features, jnp.zeros((21, 33)))
+    view = RingView(w2c_t, out_t.color, out_t.depth, ones, ones, out_t.features, jnp.zeros((21, 33)))
     active = jnp.ones(g.count, bool)
     g = eqx.tree_at(lambda x: x.features, g, g.features + 0.2 * jax.random.normal(jax.random.PRNGKey(1), g.features.shape))
     base = StepParams(capacity=1 << 14, w_sem=0.0, sc_factor=1, sc_prev_grad=True, occlusion_aware=False)
 
     def run(params, do_sc=True):
-        (loss, ovf), grad = jax.value_and_grad(_mapping_loss, has_aux=True)(g, active, cam, view, w2c_j, ones,
+        (loss, ovf), grad = jax.value_and_grad(mapping_loss, has_aux=True)(g, active, cam, view, w2c_j, ones,
                                                                             jnp.bool_(do_sc), params)
         assert not bool(ovf)
         return float(loss), np.asarray(grad.features)

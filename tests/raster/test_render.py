@@ -282,7 +282,7 @@ def test_native_binning_ties_and_special_depths():
 @needs_native
 def test_native_binning_thread_count_and_render_path(monkeypatch):
     """Same lists on 1, 2 and 3 threads (the per-thread counting sort), and render uses it."""
-    from rosejax.raster.rasterize import _bin_numpy
+    from rosejax.raster.rasterize import bin_reference
 
     r = np.random.default_rng(4)
     n, ntx, nty = 500, 9, 7
@@ -293,13 +293,13 @@ def test_native_binning_thread_count_and_render_path(monkeypatch):
     depths = np.round(r.uniform(1, 2, n), 2).astype(np.float32)
     need = int(np.sum(wd.astype(np.int64) * ht))
     for cap in (need, need // 3):
-        ref = _bin_numpy(x0, y0, wd, ht, depths, ntx, ntx * nty, cap)
+        ref = bin_reference(x0, y0, wd, ht, depths, ntx, ntx * nty, cap)
         for threads in (1, 2, 3):
-            out = native._bin_host(x0, y0, wd, ht, depths, ntx=ntx, n_tiles=ntx * nty, capacity=cap, threads=threads)
+            out = native.bin_host(x0, y0, wd, ht, depths, ntx=ntx, n_tiles=ntx * nty, capacity=cap, threads=threads)
             for x, y in zip(out, ref):
                 np.testing.assert_array_equal(x, y, err_msg=f"threads {threads}, capacity {cap}")
     calls = []
-    real = native._bin_host
-    monkeypatch.setattr(native, "_bin_host", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = native.bin_host
+    monkeypatch.setattr(native, "bin_host", lambda *a, **k: calls.append(1) or real(*a, **k))
     render(random_gaussians(12, seed=11, d=2), tilted_pose(), small_camera(20, 13), check=False)
     assert calls

@@ -18,7 +18,7 @@ from rosejax.eval import (associate_evo, associate_tum, compute_ate, evaluate_re
                           ssim, umeyama, visible_mask)
 from rosejax.io import Calibration, Trajectory, pose_from_tq, read_tum_trajectory, write_tum_trajectory
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "ate"
 EVO = json.loads((FIX / "expected_evo.json").read_text())
 SHARED = ROOT.parent / "shared" / "data"

@@ -266,7 +266,7 @@ def test_render_gradients_match_reference():
 
 def test_used_on_cpu_under_jit_and_grad(monkeypatch):
     calls = {"fwd": 0, "bwd": 0}
-    fwd, bwd = native._fwd_host, native._bwd_host
+    fwd, bwd = native.fwd_host, native.bwd_host
 
     def count(name, fn):
         def wrapped(*a, **k):
@@ -274,8 +274,8 @@ def test_used_on_cpu_under_jit_and_grad(monkeypatch):
             return fn(*a, **k)
         return wrapped
 
-    monkeypatch.setattr(native, "_fwd_host", count("fwd", fwd))
-    monkeypatch.setattr(native, "_bwd_host", count("bwd", bwd))
+    monkeypatch.setattr(native, "fwd_host", count("fwd", fwd))
+    monkeypatch.setattr(native, "bwd_host", count("bwd", bwd))
     args, (w, h) = _inputs(random_gaussians(30, seed=5, d=2), jnp.eye(4), small_camera(20, 13))
     f = jax.jit(jax.value_and_grad(lambda m, c, o, v, b: jnp.sum(native.composite_auto(m, c, o, v, b, w, h)[0]),
                                    argnums=(0, 3)))
@@ -301,7 +301,7 @@ def test_deterministic_across_runs_threads_and_isas():
     host = [np.asarray(x) for x in args[:4]] + [np.asarray(x) for x in (args[4].gaussian_ids, args[4].tile_start,
                                                                          args[4].tile_count)]
     w, h = size
-    acc, t = native._fwd_host(*host, width=w, height=h)
+    acc, t = native.fwd_host(*host, width=w, height=h)
     ga, gt = (np.asarray(x) for x in _cotangents(acc.shape, t.shape))
     supported = native.info()["isas_supported"]
     in_use = native.info()["isa"]
@@ -310,14 +310,14 @@ def test_deterministic_across_runs_threads_and_isas():
         for isa in supported:
             native.set_isa(isa)
             for threads in (1, 2):
-                native._set_threads(threads)
+                native.set_threads(threads)
                 for _ in range(2):
-                    a, tt = native._fwd_host(*host, width=w, height=h)
-                    grads = native._bwd_host(*host, a, tt, ga, gt, width=w, height=h)
+                    a, tt = native.fwd_host(*host, width=w, height=h)
+                    grads = native.bwd_host(*host, a, tt, ga, gt, width=w, height=h)
                     results.setdefault(isa, []).append((a, tt) + tuple(grads))
     finally:
         native.set_isa(in_use)
-        native._set_threads(os.cpu_count() or 1)
+        native.set_threads(os.cpu_count() or 1)
     for isa, runs in results.items():  # bit for bit, whatever the thread count
         for run in runs[1:]:
             for x, y in zip(run, runs[0]):

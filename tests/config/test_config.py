@@ -12,7 +12,7 @@ from rosejax.config.schema import MASKS_DOC, MasksRoundsSettings, Settings, Trac
 from rosejax.config.validate import validate_config
 from rosejax.errors import InputError
 
-ABLATIONS = sorted((Path(__file__).parents[1] / "rosejax" / "config" / "ablation").glob("*.yaml"))
+ABLATIONS = sorted((Path(__file__).parents[2] / "rosejax" / "config" / "ablation").glob("*.yaml"))
 
 
 def _same_typed(a, b, where=""):
