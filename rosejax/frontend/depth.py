@@ -42,14 +42,18 @@ from rosejax.init.triangulate import ANGLE_REF_DEG, triangulate_flow, triangulat
 from rosejax.geometry.warp import backproject
 from rosejax.core.lie import rotation_angle_deg
 
-#: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates)
+#: grid stride (px) of the PnP correspondences (at 320x240: ~4800 candidates). Fixed: RANSAC
+#: needs hundreds, not thousands; it sets cost, not the answer
 PNP_STRIDE: int = 4
-#: RANSAC reprojection threshold of PnP (px at the working resolution)
+#: RANSAC reprojection threshold of PnP (px at the working resolution) and its iterations. Fixed:
+#: set by DIS's sub-pixel flow error, a property of the flow, not of the scene
 PNP_THRESHOLD_PX: float = 1.0
 PNP_RANSAC_ITERS: int = 100
-#: fewest PnP inliers for a pose guess to count (else: constant velocity, logged)
+#: fewest PnP inliers for a pose guess to count (else: constant velocity, logged). Fixed: a margin
+#: over the minimal 6-point set against a chance consensus, not a property of a sequence
 PNP_MIN_INLIERS: int = 60
-#: keyframe depth weight at which a pixel is used for PnP / seeding
+#: keyframe depth weight at which a pixel is used for PnP / seeding (in units of one
+#: triangulation at ANGLE_REF: a statement about the estimate's precision, not a scene threshold)
 DEPTH_MIN_WEIGHT: float = 0.3
 #: cap on the weight carried from the previous keyframe (in units of one triangulation with
 #: ANGLE_REF parallax at the keyframe's median depth), and the weight of a depth prior
@@ -57,7 +61,8 @@ DEPTH_CARRY_CAP: float = 2.0
 #: triangulated and carried inverse depths further apart than this many standard deviations (flow
 #: noise in ANGLE_REF units, ~10 x DIS's ~0.1 deg: 0.3 is ~3 sigma of the real noise) are not averaged
 FUSE_CLASH_SIGMA: float = 0.3
-#: plausible depths as multiples of the keyframe's median depth
+#: plausible depths as multiples of the keyframe's median depth (a gross-error gate relative to the
+#: gauge, so it holds for any scene scale)
 DEPTH_RANGE: tuple[float, float] = (0.2, 8.0)
 #: the wide-baseline partner of a keyframe: the other keyframe with the longest baseline whose
 #: rotation to it is at most WIDE_MAX_ROTATION_DEG (de-rotated DIS flow held up to ~13 deg on TUM
@@ -68,7 +73,8 @@ WIDE_MIN_GAIN: float = 2.0
 WIDE_EPIPOLAR_PX: float = 2.0
 #: ... and the triangulation weight at which a wide-baseline depth counts (one triangulation at ANGLE_REF)
 WIDE_MIN_WEIGHT: float = 1.0
-#: forward-backward threshold (px) of the triangulation confidence (as in the initialisation)
+#: forward-backward threshold (px) of the triangulation confidence (as in the initialisation; DIS's
+#: error, not the scene's)
 TRI_FB_THRESHOLD_PX: float = 2.0
 
 
