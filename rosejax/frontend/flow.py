@@ -109,7 +109,9 @@ def fb_error(flow_fw: np.ndarray, flow_bw: np.ndarray) -> np.ndarray:
     h, w = flow_fw.shape[:2]
     target = pixel_grid(h, w) + flow_fw  # (H, W, 2)
     back = sample_bilinear(flow_bw, target) + flow_fw  # (H, W, 2)
-    err = cv2.magnitude(np.ascontiguousarray(back[..., 0]), np.ascontiguousarray(back[..., 1]))
+    # numpy, not cv2.magnitude: OpenCV's IPP kernel rounds the last bit by the arrays' memory
+    # alignment, i.e. by the heap's state, and runs then diverged through the flow confidence
+    err = np.sqrt(np.square(back[..., 0]) + np.square(back[..., 1]))
     return np.where(inside_image(target, (w, h)), err, np.float32(np.inf))
 
 

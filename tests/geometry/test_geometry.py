@@ -84,6 +84,27 @@ def test_fb_error_flags_inconsistent_flow():
     assert not valid[5:10, 5:10].any() and valid[12:, 12:].all() and np.allclose(conf[12:, 12:], 1)
 
 
+def test_fb_error_does_not_depend_on_the_arrays_memory_alignment():
+    # OpenCV's IPP magnitude rounded the last bit by the output's alignment (the heap's state):
+    # whole runs diverged between two processes from that one bit
+    rng = np.random.default_rng(0)
+    fw, bw = (rng.normal(scale=3, size=(48, 64, 2)).astype(np.float32) for _ in range(2))
+
+    def placed(a, off):  # a copy of a starting `off` floats past a 64-byte boundary
+        buf = np.empty(a.size + 32, np.float32)
+        base = (-buf.ctypes.data // 4) % 16
+        view = buf[base + off: base + off + a.size].reshape(a.shape)
+        view[...] = a
+        return view
+
+    ref = flow.fb_error(fw, bw)
+    for off in range(16):
+        np.testing.assert_array_equal(flow.fb_error(placed(fw, off), placed(bw, off)), ref)
+    back = flow.sample_bilinear(bw, flow.pixel_grid(48, 64) + fw) + fw
+    inside = np.isfinite(ref)
+    np.testing.assert_allclose(ref[inside], np.linalg.norm(back, axis=-1)[inside], rtol=1e-6)
+
+
 def test_compose_flows_matches_its_reference_and_adds_translations():
     r = np.random.default_rng(1)
     smooth = lambda: cv2.GaussianBlur(r.normal(0, 4, (30, 40, 2)).astype(np.float32), (0, 0), 4.0)
