@@ -26,9 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     ap.add_argument("--out", help="run the later stages too and write the outputs here")
     args = ap.parse_args(argv)
-    from rosejax.pipeline import offline
     from rosejax.pipeline.outputs import run_result
-    from rosejax.pipeline.replay import load, replay_context, run_stage
+    from rosejax.pipeline.replay import backend_stages, load, replay_context, run_stage
     from rosejax.run import write_outputs
 
     if not Path(args.recording).is_file():
@@ -44,13 +43,12 @@ def main(argv=None) -> int:
     name = Path(args.recording).stem
     s = run_stage(ctx, name, rec.state, *rec.args)
     if args.out:
-        later = [] if name == "result" else (["refine"] if name == "bundle_adjust" else [])
-        rounds = offline.mask_rounds(ctx)
-        first_round = int(name.rsplit("_", 1)[1]) if name.startswith("mask_round_") else 0
-        later += [f"mask_round_{r + 1}" for r in range(first_round, rounds)] if name != "result" else []
-        for stage in later:
-            args_ = (int(stage.rsplit("_", 1)[1]) - 1,) if stage.startswith("mask_round_") else ()
-            s = run_stage(ctx, stage, s, *args_)
+        stages = backend_stages(ctx)
+        names = [n for n, _ in stages]
+        if name not in names:
+            raise InputError(f"{args.recording}: stage {name} is not one of this config's stages ({', '.join(names)})")
+        for stage, stage_args in stages[names.index(name) + 1:]:
+            s = run_stage(ctx, stage, s, *stage_args)
         metrics = write_outputs(run_result(ctx, s), ctx.cfg, Path(args.out), lines)
         print(f"wrote {args.out}/ (keyframes {metrics['keyframes']}, gaussians {metrics['gaussians']}"
               + (f", ate_sim3_cm {metrics['ate_sim3_cm']}" if "ate_sim3_cm" in metrics else "") + ")")

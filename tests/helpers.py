@@ -8,6 +8,7 @@ import numpy as np
 import optax
 
 from rosejax import Camera, Gaussians
+from rosejax.core.losses import weighted_l1
 from rosejax.raster import capacity_for, render_with_capacity, required_capacity
 
 
@@ -55,16 +56,10 @@ class MapFitConfig:
         return {f.name: getattr(self, f"lr_{f.name}") for f in dataclasses.fields(Gaussians)}
 
 
-def _weighted_l1(pred, target, w):
-    from rosejax.core.losses import weighted_l1
-
-    return weighted_l1(pred, target, w)
-
-
 def mapping_loss(g, w2c, rgb, depth, static, camera: Camera, capacity: int, w_depth: float):
     out = render_with_capacity(g, w2c, camera, capacity=capacity)
-    l_color = _weighted_l1(out.color, rgb, static)
-    l_depth = _weighted_l1(out.depth, depth, static * (depth > 0))
+    l_color = weighted_l1(out.color, rgb, static)
+    l_depth = weighted_l1(out.depth, depth, static * (depth > 0))
     return l_color + w_depth * l_depth, out.overflow
 
 

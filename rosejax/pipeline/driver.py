@@ -10,10 +10,10 @@ be replayed alone (``rosejax.pipeline.replay``).
 from __future__ import annotations
 
 from rosejax.io import Sequence
-from rosejax.pipeline import offline, online
+from rosejax.pipeline import online
 from rosejax.pipeline.context import build_context
 from rosejax.pipeline.outputs import RunResult, run_result
-from rosejax.pipeline.replay import run_stage
+from rosejax.pipeline.replay import backend_stages, run_stage
 
 
 def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None) -> RunResult:
@@ -24,8 +24,6 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None) ->
     for t in range(s.front.kf + 1, ctx.n):
         s = online.process_frame(ctx, s, t)
     s = online.finish(ctx, s)
-    s = run_stage(ctx, "bundle_adjust", s)
-    s = run_stage(ctx, "refine", s)
-    for r in range(offline.mask_rounds(ctx)):
-        s = run_stage(ctx, f"mask_round_{r + 1}", s, r)
-    return run_result(ctx, run_stage(ctx, "result", s))
+    for name, args in backend_stages(ctx):  # bundle_adjust, refine, mask_round_1..N, result
+        s = run_stage(ctx, name, s, *args)
+    return run_result(ctx, s)

@@ -39,8 +39,11 @@ from rosejax.raster import capacity_for
 RANSAC_SEED: int = 0
 #: the intersection buffer stops doubling here (2^28 entries: ~3 GB of buffers)
 MAX_CAPACITY: int = 1 << 28
-#: a tracking step whose loss exceeds this multiple of the running median is reported
+#: a tracking step whose loss exceeds this multiple of the running median is reported ...
 LOSS_ALARM_FACTOR: float = 3.0
+#: ... the median of the last LOSS_WINDOW finite losses, once more than LOSS_MIN_HISTORY are known
+LOSS_WINDOW: int = 50
+LOSS_MIN_HISTORY: int = 10
 #: online free-space carving: a keyframe carves with its pixels of at least this pseudo-depth
 #: confidence (static ones only; a property of the depth filter's confidence scale) ...
 CARVE_MIN_CONFIDENCE: float = 0.5
@@ -302,7 +305,7 @@ def checked_pose(ctx: Context, front: FrontEnd, t: int, out: StepOutputs, guess,
     loss = float(out.track_loss)
     if not np.isfinite(loss):
         return front, w2c_t, loss
-    ref_loss = float(np.median(front.losses[-50:])) if len(front.losses) > 10 else None
+    ref_loss = float(np.median(front.losses)) if len(front.losses) > LOSS_MIN_HISTORY else None
     poor = ref_loss is not None and loss > LOSS_ALARM_FACTOR * ref_loss
     poor_since = front.poor_since
     if poor and poor_since is None:
@@ -314,7 +317,7 @@ def checked_pose(ctx: Context, front: FrontEnd, t: int, out: StepOutputs, guess,
         poor_since = None
     if poor and guess.ok:
         w2c_t = w2c_guess  # the photometric refinement is not trusted against a poor view
-    return dataclasses.replace(front, losses=front.losses + (loss,), poor_since=poor_since), w2c_t, loss
+    return dataclasses.replace(front, losses=(front.losses + (loss,))[-LOSS_WINDOW:], poor_since=poor_since), w2c_t, loss
 
 
 def process_frame(ctx: Context, s: RunState, t: int) -> RunState:

@@ -124,7 +124,7 @@ class FrontEnd:
     kf_weight: np.ndarray  # (H, W) the depth filter's information (zero on its mask)
     prev: tuple[int, ...]  # the last two tracked frames (constant velocity)
     affine: np.ndarray  # (2,) exposure (log gain, bias) of the last step
-    losses: tuple[float, ...] = ()  # finite tracking losses so far
+    losses: tuple[float, ...] = ()  # the last finite tracking losses (online.LOSS_WINDOW)
     poor_since: int | None = None  # first frame of a run of alarming tracking losses
     failures: tuple[int, ...] = ()  # frames whose PnP failed
     #: keyframe -> ((frame, grid observations, usable), ...): the BA's non-keyframe observations

@@ -63,6 +63,14 @@ def stage_functions() -> dict:
             "mask_round": offline.mask_round, "result": lambda ctx, s: s}
 
 
+def backend_stages(ctx) -> list[tuple[str, tuple]]:
+    """The run's back-end stages in order: (name, arguments after (ctx, state))."""
+    from rosejax.pipeline import offline
+
+    rounds = [(f"mask_round_{r + 1}", (r,)) for r in range(offline.mask_rounds(ctx))]
+    return [("bundle_adjust", ()), ("refine", ())] + rounds + [("result", ())]
+
+
 def stage_name(name: str) -> str:
     return "mask_round" if name.startswith("mask_round_") else name
 

@@ -55,7 +55,7 @@ class MaskResult:
     changed: dict = dataclasses.field(default_factory=dict)
 
 
-def map_view(geom: MaskGeometry, depth: np.ndarray | None,
+def resized_map(geom: MaskGeometry, depth: np.ndarray | None,
              map_rgb: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The static map's depth and colour resized to the working size (depth: nearest, so that
     the map's edges and holes stay where they are)."""
@@ -93,10 +93,10 @@ class MotionMasker:
                  map_rgb: np.ndarray | None = None) -> MaskResult:
         """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (h, w) of the static map
         at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0). A map
-        view of another size than the frame's is resized to it (:func:`map_view`)."""
+        view of another size than the frame's is resized to it (:func:`resized_map`)."""
         cfg, geom, st = self.cfg, self.geom, self.state
         t0 = time.perf_counter()
-        depth, map_rgb = map_view(geom, depth, map_rgb)
+        depth, map_rgb = resized_map(geom, depth, map_rgb)
         if not cfg.enabled:
             blank = np.zeros((geom.h, geom.w), bool)
             st.masks[t] = blank
