@@ -11,9 +11,13 @@ Two entry points over :class:`rosejax.backend.tracks.Star` tracks:
 Both minimise the robust (soft-L1) reprojection error of all tracks. Each point's inverse depth
 along its reference ray is solved in closed form for the current poses (variable projection,
 :func:`_project_star`), which leaves only 1 + 6 x (frames) unknowns: the per-star normal
-equations come from exact forward-mode Jacobians in JAX (float64) and the hand-written
-Levenberg-Marquardt loop of :mod:`rosejax.backend.lm` solves them. Observations far off after a
+equations come from exact forward-mode Jacobians in JAX (float64) and optimistix's
+Levenberg-Marquardt solves them (:func:`solve`, one jitted pure function over the arrays of a
+:class:`BaProblem`; the robust soft-L1 loss enters as IRLS sqrt weights, the problem reaches the
+solver compressed to its normal equations, :func:`_whitened`). Observations far off after a
 first solve are trimmed (the closed-form depths are not robust) and the problem is solved again.
+Each solve runs to convergence (BA_RTOL / BA_ATOL on Jacobi-scaled parameters), so its answer is
+the minimum itself, not the point where a cost-decrease test happened to stop.
 
 Poses are world-to-camera (R, t) with x_cam = R x_world + t in the OpenCV camera frame; pixels
 (u, v) with the pixel-centre convention of :mod:`rosejax.geometry.epipolar`.
@@ -27,9 +31,10 @@ from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
-from rosejax.backend.lm import levenberg_marquardt
 from rosejax.backend.tracks import MIN_POINTS_PER_STAR, STAR_POINTS, Star
 from rosejax.errors import InputError
 from rosejax.geometry import epipolar
@@ -45,17 +50,31 @@ FOCAL_RANGE_W: tuple[float, float] = (0.3, 3.0)
 REFINE_LOSS_SCALE_PX: float = 1.0
 #: bundle-adjustment shapes are padded to multiples of these (stars, points per star). Fixed:
 #: compile-cache granularity (each new shape is an XLA compile), no effect on the result
-STAR_BUCKET: int = 8
+STAR_BUCKET: int = 4
 POINT_BUCKET: int = 100
 #: observations with a reprojection residual above this (px) are dropped before the final solve.
 #: Fixed: ~15 x DIS's flow noise, so only gross flow errors (movers, occlusions) go
 BA_OUTLIER_PX: float = 3.0
-#: relative cost / step tolerance of the bundle adjustment: 1e-6 stops once f moves < ~0.01 %.
-#: Fixed: far below the focal's real scatter, so tighter only costs iterations
-BA_FTOL: float = 1e-6
-#: Levenberg-Marquardt iterations per solve. Fixed: the solves converge in far fewer; a bound
-#: on time, not a tuning
-BA_MAX_ITERS: int = 50
+#: optimistix Levenberg-Marquardt tolerances (relative and absolute, max-norm) on the steps of
+#: the scaled parameters (one unit moves the residuals by ~sqrt(1 / BA_LAMBDA0) px) and on the
+#: compressed residuals. The IRLS solve converges linearly (~x0.26 per step on the demo, ~x0.6
+#: on teddy). At 1e-4 the teddy solution is 2.4e-7 (relative) from the one at 1e-6, far below
+#: what float noise moves the minimum itself, in 27 + 16 steps instead of 36 + 24; the old
+#: cost-decrease test (1e-6 of the cost) stopped short along the slow directions, at a point
+#: that depended on the iteration count. Below 1e-6 hits the float noise floor (~1e-7 units):
+#: rejected steps until the step shrinks. Fixed: a convergence criterion, not a tuning
+BA_RTOL: float = 1e-4
+BA_ATOL: float = 1e-4
+#: optimistix steps per solve (accepted and rejected). Fixed: the solves converge in far fewer;
+#: a bound on time, not a tuning
+BA_MAX_STEPS: int = 100
+#: initial Levenberg-Marquardt damping relative to diag(J^T J) (the parameter scaling puts it
+#: at optimistix's lambda = 1). Fixed: the trust region adapts it within a few steps
+BA_LAMBDA0: float = 1e-3
+#: diagonal added to the scaled J^T J (whose diagonal is 1 / BA_LAMBDA0 at the start) before its
+#: Cholesky factor: keeps it positive definite in directions no residual constrains. Fixed: a
+#: numerical floor, 1e-12 of the diagonal
+BA_JITTER: float = 1e-9
 #: Gauss-Newton steps of the closed-form per-point inverse depth. Fixed: the linear start is
 #: already close; two steps reach the reprojection optimum well below the flow noise
 INV_DEPTH_GN_STEPS: int = 2
@@ -278,15 +297,27 @@ def _star_residuals_jax(log_f, q_ref, q_views, R0_ref, t0_ref, R0_views, t0_view
     return _project_star(jnp.exp(log_f), pp, pts, obs, mask, R_ji, t_ji, jnp)[1]
 
 
+def robust_residuals(r, c):
+    """Soft-L1 as least squares: residual 2-vectors r (..., 2) px -> r sqrt(w) with the sqrt
+    weight w = rho(|r|^2) / |r|^2 = 2 / (1 + sqrt(1 + |r|^2 / c^2)), so that the squared norm of
+    each is exactly scipy's soft-L1 loss rho(s) = 2 c^2 (sqrt(1 + s / c^2) - 1) of s = |r|^2.
+    Smooth everywhere (w(0) = 1, inliers are weighted quadratically, outliers linearly), and
+    differentiated exactly: the least-squares gradient is the robust cost's."""
+    s = jnp.sum(r * r, axis=-1, keepdims=True)
+    return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s / (c * c))))
+
+
 def _soft_l1(r2, c):
     """scipy's soft-L1 loss of squared residuals r2 at scale c: 2 c^2 (sqrt(1 + r2 / c^2) - 1)."""
     return 2.0 * c * c * (jnp.sqrt(1.0 + r2 / (c * c)) - 1.0)
 
 
-def _star_normal_equations(log_f, q_ref, q_views, *consts_and_c):
-    """IRLS Gauss-Newton blocks of one star over [log f, q_ref (6), q_views (6 V)]:
-    (H (7+6V, 7+6V), g (7+6V,), cost). Soft-L1 as reweighted least squares: each observation
-    (2 residuals) gets the weight rho'(|r|^2) = 1 / sqrt(1 + |r|^2 / c^2)."""
+def _star_blocks(log_f, q_ref, q_views, *consts_and_c):
+    """IRLS Gauss-Newton blocks of one star over its parameters [log f, q_ref (6), q_views
+    (6 V)]: (soft-L1 cost, H (7+6V, 7+6V), g (7+6V,)). Soft-L1 as reweighted least squares:
+    each observation (2 residuals) gets the sqrt weight of w = rho'(|r|^2) = 1 / sqrt(1 +
+    |r|^2 / c^2), so g = J^T W r is the exact gradient of half the robust cost and H = J^T W J
+    its Gauss-Newton Hessian (exact forward-mode Jacobian, float64)."""
     *consts, c = consts_and_c
     r = _star_residuals_jax(log_f, q_ref, q_views, *consts)  # (V, N, 2)
     d = jax.jacfwd(_star_residuals_jax, argnums=(0, 1, 2))(log_f, q_ref, q_views, *consts)
@@ -295,59 +326,193 @@ def _star_normal_equations(log_f, q_ref, q_views, *consts_and_c):
     r2 = jnp.sum(r * r, -1)
     w = jnp.repeat((1.0 / jnp.sqrt(1.0 + r2 / (c * c))).reshape(-1), 2)  # (V N 2,)
     Jw = J * w[:, None]
-    return J.T @ Jw, Jw.T @ r.reshape(-1), jnp.sum(_soft_l1(r2, c))
+    return jnp.sum(_soft_l1(r2, c)), J.T @ Jw, Jw.T @ r.reshape(-1)
 
 
 _AXES = (None, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)
-_batched_normal_equations = jax.jit(jax.vmap(_star_normal_equations, in_axes=_AXES))
-_batched_residuals = jax.jit(jax.vmap(_star_residuals_jax, in_axes=_AXES[:-1]))
 
 
-class _Evaluator:
-    """Evaluates the padded problem in JAX (float64; construct and call inside
-    ``jax.enable_x64(True)``) from the global parameter vector x = [log f, node params (6 K)]."""
+class BaProblem(NamedTuple):
+    """The padded problem as a pytree of arrays (what :func:`solve` takes): S stars of V views
+    and N points over K pose nodes, P = 1 + 6 K parameters x = [log f, per node (rotation 3,
+    translation 3)] as increments on (R0, t0)."""
 
-    def __init__(self, prob: _Problem, mask: np.ndarray, pp, loss_scale: float):
-        self.prob = prob
+    pts: jax.Array  # (S, N, 2) reference pixels
+    obs: jax.Array  # (S, V, N, 2) observations
+    mask: jax.Array  # (S, V, N) bool
+    ref_node: jax.Array  # (S,) int
+    view_nodes: jax.Array  # (S, V) int (padding: the ref node, masked out)
+    R0: jax.Array  # (K, 3, 3) initial world-to-camera rotations of the nodes
+    t0: jax.Array  # (K, 3)
+    free: jax.Array  # (P,) bool
+    pp: jax.Array  # (2,) principal point
+
+
+def _star_args(x, prob: BaProblem, mask):
+    q = x[1:].reshape(-1, 6)
+    return (x[0], q[prob.ref_node], q[prob.view_nodes], prob.R0[prob.ref_node], prob.t0[prob.ref_node],
+            prob.R0[prob.view_nodes], prob.t0[prob.view_nodes], prob.pts, prob.obs, mask, prob.pp)
+
+
+def residuals(x, prob: BaProblem, mask=None):
+    """Reprojection residuals (S, V, N, 2) px (0 off the mask) at parameters x (P,)."""
+    mask = prob.mask if mask is None else mask
+    return jax.vmap(_star_residuals_jax, in_axes=_AXES[:-1])(*_star_args(x, prob, mask))
+
+
+def _normal_equations(x, prob: BaProblem, mask, c):
+    """(soft-L1 cost, H = J^T W J (P, P), g = J^T W r (P,)) over all parameters."""
+    cost, Hs, gs = jax.vmap(_star_blocks, in_axes=_AXES)(*_star_args(x, prob, mask), c)
+    S, V = prob.view_nodes.shape
+    node_cols = lambda n: 1 + 6 * n[..., None] + jnp.arange(6)  # noqa: E731
+    cols = jnp.concatenate([jnp.zeros((S, 1), prob.ref_node.dtype), node_cols(prob.ref_node),
+                            node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)  # (S, 7 + 6 V)
+    P = x.shape[0]
+    H = jnp.zeros((P, P), x.dtype).at[cols[:, :, None], cols[:, None, :]].add(Hs)
+    g = jnp.zeros(P, x.dtype).at[cols].add(gs)
+    return jnp.sum(cost), H, g
+
+
+class _Scaled(NamedTuple):
+    """The solve's fixed context: x = base + scale * y (scale 0 on held parameters)."""
+
+    prob: BaProblem
+    mask: jax.Array
+    base: jax.Array  # (P,)
+    scale: jax.Array  # (P,)
+    c: jax.Array  # () soft-L1 scale, px
+
+
+def _whitened_parts(y, sc: _Scaled):
+    x = sc.base + sc.scale * y
+    cost, H, g = _normal_equations(x, sc.prob, sc.mask, sc.c)
+    held = sc.scale == 0
+    Hy = sc.scale[:, None] * H * sc.scale[None, :] + jnp.diag(jnp.where(held, 1.0, BA_JITTER))
+    L = jnp.linalg.cholesky(Hy)
+    z = jax.scipy.linalg.solve_triangular(L, sc.scale * g, lower=True)
+    # |z|^2 = g^T H^-1 g <= sum w |r|^2 <= the soft-L1 cost (rho concave, rho(0) = 0)
+    rest = jnp.sqrt(jnp.maximum(cost - jnp.sum(z * z), 0.0))
+    return jnp.concatenate([z, rest[None]]), L
+
+
+@jax.custom_jvp
+def _whitened(y, sc: _Scaled):
+    """The robust least-squares problem compressed to P + 1 residuals with the same geometry:
+    [L^-1 g, sqrt(cost - |L^-1 g|^2)] with L L^T = H = J^T W J and g = J^T W r in the scaled
+    parameters y (IRLS sqrt weights W, see :func:`_star_blocks`). Its squared norm is the
+    soft-L1 cost, and its Jacobian (custom JVP) is [L^T; 0], so J~^T J~ = H and J~^T r~ = g:
+    every Levenberg-Marquardt step, predicted reduction and accepted cost of optimistix is that
+    of the reweighted full residual vector (S V N 2 entries), while its dense linear algebra is
+    (P + 1) x P. The per-star Jacobians are exact (forward mode) and assembled block-sparse."""
+    return _whitened_parts(y, sc)[0]
+
+
+def _whitened_jvp(primals, tangents):
+    y, sc = primals
+    dy, dsc = tangents
+    out, L = _whitened_parts(y, sc)
+    t = jnp.zeros_like(out) if isinstance(dy, SymbolicZero) else jnp.concatenate([L.T @ dy, jnp.zeros(1, out.dtype)])
+    # data tangents (a caller differentiating through the solve, optimistix's implicit adjoint):
+    # the exact derivative of the compressed vector at fixed y; skipped when zero (the solve)
+    leaves, treedef = jax.tree_util.tree_flatten(sc)
+    dleaves = treedef.flatten_up_to(dsc)
+    idx = [i for i, d in enumerate(dleaves) if not isinstance(d, SymbolicZero)
+           and jnp.issubdtype(jnp.result_type(leaves[i]), jnp.inexact)]
+    if not idx:
+        return out, t
+
+    def of_data(*vals):
+        ls = list(leaves)
+        for i, v in zip(idx, vals):
+            ls[i] = v
+        return _whitened_parts(y, jax.tree_util.tree_unflatten(treedef, ls))[0]
+
+    _, t_data = jax.jvp(of_data, tuple(leaves[i] for i in idx), tuple(dleaves[i] for i in idx))
+    return out, t + t_data
+
+
+_whitened.defjvp(_whitened_jvp, symbolic_zeros=True)
+
+
+class SolveResult(NamedTuple):
+    """Result of :func:`solve`."""
+
+    x: jax.Array  # (P,) parameters
+    mask: jax.Array  # (S, V, N) observations used (after the outlier trim)
+    residuals: jax.Array  # (S, V, N, 2) px, 0 off mask
+    sigma_first: jax.Array  # () formal standard error of x[0] (NaN if held)
+    steps: jax.Array  # (2,) optimistix steps of the two solves
+    converged: jax.Array  # (2,) bool: each solve met its tolerance within max_steps
+
+
+def _jacobi_scale(H, free):
+    """Parameter scaling of one solve from J^T W J at its start: 1 / sqrt(BA_LAMBDA0 diag) on
+    the free parameters, 0 on held ones (and on parameters no residual depends on). Rotations
+    (rad), translations (scene units) and log f become commensurate (conditioning), and
+    optimistix's damping lambda I (lambda = 1 at the start) is Marquardt's BA_LAMBDA0 diag."""
+    d = jnp.diag(H)
+    ok = free & (d > 1e-12 * jnp.max(d))
+    return jnp.where(ok, 1.0 / jnp.sqrt(BA_LAMBDA0 * jnp.where(ok, d, 1.0)), 0.0)
+
+
+def _robust_solve(x0, scale, prob: BaProblem, mask, c, max_steps: int):
+    """One optimistix Levenberg-Marquardt solve of the robust cost from x0 -> (x, steps, ok)."""
+    import optimistix as optx
+
+    sc = _Scaled(prob, mask, x0, scale, c)
+    solver = optx.LevenbergMarquardt(rtol=BA_RTOL, atol=BA_ATOL)
+    sol = optx.least_squares(lambda y, s: _whitened(y, s), solver, jnp.zeros_like(x0), sc,
+                             max_steps=max_steps, throw=False)
+    return x0 + scale * sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+def solve(x0, prob: BaProblem, loss_scale=REFINE_LOSS_SCALE_PX, outlier_px=BA_OUTLIER_PX,
+          bounds=(-np.inf, np.inf), *, max_steps: int = BA_MAX_STEPS, sigma: bool = True) -> SolveResult:
+    """The bundle adjustment as one pure function over arrays (jit-compatible; float64 under
+    ``jax.enable_x64``): robust (soft-L1) Levenberg-Marquardt of optimistix from x0, then the
+    observations with a reprojection residual above outlier_px are dropped (the closed-form
+    depths are not robust) and it is solved again from there. x[0] (log f) is clipped into
+    ``bounds`` at the end; ``sigma``: also its formal standard error (NaN without). Can be
+    differentiated through (optimistix's implicit adjoint) w.r.t. the problem's float arrays,
+    the trim held."""
+    c = jnp.asarray(loss_scale, x0.dtype)
+    x, n1, ok1 = _solve_jit(x0, _jacobi_scale(_ne_jit(x0, prob, prob.mask, c)[1], prob.free), prob, prob.mask, c,
+                            max_steps)
+    mask = prob.mask & (jnp.linalg.norm(_residuals_jit(x, prob, prob.mask), axis=-1) < outlier_px)
+    x, n2, ok2 = _solve_jit(x, _jacobi_scale(_ne_jit(x, prob, mask, c)[1], prob.free), prob, mask, c, max_steps)
+    x = x.at[0].set(jnp.clip(x[0], bounds[0], bounds[1]))
+    r = _residuals_jit(x, prob, mask)
+    s = _first_sigma(x, prob, mask, c) if sigma else jnp.asarray(jnp.nan, x.dtype)
+    return SolveResult(x, mask, r, s, jnp.stack([n1, n2]), jnp.stack([ok1, ok2]))
+
+
+def _first_sigma(x, prob: BaProblem, mask, c):
+    """Formal standard error of x[0] (NaN if held): Gauss-Newton (IRLS) covariance on the free
+    parameters scaled by the residual variance. A lower bound in practice (correlated flow
+    errors, rolling shutter make the real scatter larger): compare setups with it."""
+    cost, H, _ = _ne_jit(x, prob, mask, c)
+    n_free = jnp.sum(prob.free)
+    Hf = jnp.where(prob.free[:, None] & prob.free[None, :], H, jnp.eye(H.shape[0]))
+    var = 2.0 * cost / jnp.maximum(2 * jnp.sum(mask) - n_free, 1)
+    e0 = jnp.zeros(H.shape[0], H.dtype).at[0].set(1.0)
+    return jnp.where(prob.free[0], jnp.sqrt(var * jnp.linalg.solve(Hf, e0)[0]), jnp.nan)
+
+
+_solve_jit = jax.jit(_robust_solve, static_argnums=5)
+_ne_jit = jax.jit(_normal_equations)
+_residuals_jit = jax.jit(residuals)
+
+
+def _run(prob_np, pp, x0: np.ndarray, bounds, loss_scale: float, outlier_px: float, max_steps: int):
+    """solve() on a numpy problem (float64) -> (x, mask, sigma, residuals) as numpy arrays."""
+    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
         f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
-        self.consts = (f64(prob.R0[prob.ref_node]), f64(prob.t0[prob.ref_node]),
-                       f64(prob.R0[prob.view_nodes]), f64(prob.t0[prob.view_nodes]),
-                       f64(prob.pts), f64(prob.obs), jnp.asarray(mask), f64(pp))
-        self.c = f64(loss_scale)
-        S, V = prob.view_nodes.shape
-        # global column of each star's block column: [log f, ref node (6), view nodes (6 V)]
-        node_cols = lambda n: 1 + 6 * n[..., None] + np.arange(6)  # noqa: E731
-        self.cols = np.concatenate([np.zeros((S, 1), int), node_cols(prob.ref_node),
-                                    node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)
-
-    @property
-    def n_residuals(self) -> int:
-        """Scalar residuals counted (two per used observation)."""
-        return 2 * int(np.asarray(self.consts[6]).sum())
-
-    def _args(self, x):
-        q = x[1:].reshape(-1, 6)  # gathered in numpy: eager JAX gathers would compile per shape
-        return (jnp.asarray(x[0], jnp.float64), jnp.asarray(q[self.prob.ref_node], jnp.float64),
-                jnp.asarray(q[self.prob.view_nodes], jnp.float64))
-
-    def residuals(self, x) -> np.ndarray:
-        return np.asarray(_batched_residuals(*self._args(x), *self.consts))  # (S, V, N, 2)
-
-    def cost(self, x) -> float:
-        """Soft-L1 cost (same as the normal equations'), from the residuals: one compile less."""
-        r2 = np.sum(self.residuals(x) ** 2, axis=-1)
-        c2 = float(self.c) ** 2
-        return float(np.sum(2.0 * c2 * (np.sqrt(1.0 + r2 / c2) - 1.0)))
-
-    def normal_equations(self, x):
-        """Dense (H, g, cost) over all 1 + 6 K parameters (fixed ones included)."""
-        Hs, gs, costs = (np.asarray(a) for a in
-                         _batched_normal_equations(*self._args(x), *self.consts, self.c))
-        n = x.size
-        H, g = np.zeros((n, n)), np.zeros(n)
-        np.add.at(H, (self.cols[:, :, None], self.cols[:, None, :]), Hs)
-        np.add.at(g, self.cols, gs)
-        return H, g, float(costs.sum())
+        prob = BaProblem(f64(prob_np.pts), f64(prob_np.obs), jnp.asarray(prob_np.mask),
+                         jnp.asarray(prob_np.ref_node, jnp.int32), jnp.asarray(prob_np.view_nodes, jnp.int32),
+                         f64(prob_np.R0), f64(prob_np.t0), jnp.asarray(prob_np.free), f64(pp))
+        res = solve(f64(x0), prob, loss_scale, outlier_px, bounds, max_steps=max_steps,
+                    sigma=bool(prob_np.free[0]))
+        return (np.asarray(res.x), np.asarray(res.mask), float(res.sigma_first), np.asarray(res.residuals))
 
 
 @dataclass(frozen=True)
@@ -381,21 +546,6 @@ class BundleResult:
         return None
 
 
-def _solve(prob: _Problem, pp, x: np.ndarray, bounds, loss_scale: float, outlier_px: float,
-           max_iters: int):
-    """Two robust LM solves with outlier trimming in between -> (x, mask, sigma_rel, residuals)."""
-    mask = prob.mask
-    with jax.enable_x64(True):  # float64: residual precision far below the 0.2 px flow noise
-        for trim in (False, True):
-            if trim:  # drop gross outliers of the first solve, then solve again from there
-                r = _Evaluator(prob, mask, pp, loss_scale).residuals(x)
-                mask = mask & (np.linalg.norm(r, axis=-1) < outlier_px)
-            ev = _Evaluator(prob, mask, pp, loss_scale)
-            x, sigma = levenberg_marquardt(ev, x, prob.free, bounds, max_iters, BA_FTOL)
-        r = ev.residuals(x)
-    return x, mask, sigma, r
-
-
 def _relative_poses(prob: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per padded star, each view's pose relative to its reference: (S, V, 3, 3), (S, V, 3)."""
     R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
@@ -406,7 +556,7 @@ def _relative_poses(prob: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height: int, *,
                         fix_focal: bool = False, loss_scale: float = REFINE_LOSS_SCALE_PX,
-                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        outlier_px: float = BA_OUTLIER_PX, max_steps: int = BA_MAX_STEPS,
                         focal_range_w: tuple[float, float] = FOCAL_RANGE_W) -> BundleResult:
     """Bundle adjustment of f (unless fixed) and the absolute poses of all frames of the stars.
 
@@ -431,7 +581,7 @@ def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height
         prob, _, kept = _make_problem(stars, inits, fix_focal=True, link=False)
         x = np.zeros(prob.free.size)
         x[0] = log_f0
-        x, _, _, _ = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+        x, _, _, _ = _run(prob, pp, x, bounds, loss_scale, outlier_px, max_steps)
         R_ji, t_ji = _relative_poses(prob, x)
         for s, k in enumerate(kept):
             v_n = len(stars[k].views)
@@ -439,7 +589,7 @@ def bundle_adjust_stars(stars: Sequence[Star], focal0: float, width: int, height
     prob, nodes, kept = _make_problem(stars, inits, fix_focal, link=True)
     x = np.zeros(prob.free.size)
     x[0] = log_f0
-    x, mask, sigma, r = _solve(prob, pp, x, bounds, loss_scale, outlier_px, max_iters)
+    x, mask, sigma, r = _run(prob, pp, x, bounds, loss_scale, outlier_px, max_steps)
     f = focal0 if fix_focal else math.exp(x[0])
     R, t = _node_pose(x[1:].reshape(-1, 6), prob.R0, prob.t0)
     R_ji, t_ji = _relative_poses(prob, x)
@@ -454,7 +604,7 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
                         K: np.ndarray, *, fix_focal: bool = True, fixed_frames: Sequence[int] = (),
                         return_structure: bool = False,
                         loss_scale: float = REFINE_LOSS_SCALE_PX,
-                        outlier_px: float = BA_OUTLIER_PX, max_iters: int = BA_MAX_ITERS,
+                        outlier_px: float = BA_OUTLIER_PX, max_steps: int = BA_MAX_STEPS,
                         focal_range_w: tuple[float, float] = FOCAL_RANGE_W):
     """Bundle adjustment of the world-to-camera poses w2c0 (F, 4, 4) of frames ``frame_ids``
     (and of f unless fixed) from stars over those frames, starting from the given poses.
@@ -504,7 +654,7 @@ def bundle_adjust_poses(stars: Sequence[Star], frame_ids: Sequence[int], w2c0: n
     bounds = (math.log(focal_range_w[0] * width), math.log(focal_range_w[1] * width))
     x = np.zeros(free.size)
     x[0] = math.log(fx)
-    x, used, _, r = _solve(prob, (cx, cy), x, bounds, loss_scale, outlier_px, max_iters)
+    x, used, _, r = _run(prob, (cx, cy), x, bounds, loss_scale, outlier_px, max_steps)
     R, t = _node_pose(x[1:].reshape(-1, 6), R0, t0)
     w2c = np.tile(np.eye(4), (len(frame_ids), 1, 1))
     w2c[:, :3, :3], w2c[:, :3, 3] = R, t
