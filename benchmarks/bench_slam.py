@@ -44,7 +44,8 @@ def bench(path: Path, overrides: list[str]) -> dict:
                flow_ms=_median(r.frame_ms["flow"]), track_ms=_median(r.frame_ms["track"]),
                keyframe_ms=_median(r.frame_ms["keyframe"]), ba_s=r.timings["ba"], refine_s=r.timings["refine"],
                gaussians=int(np.asarray(r.pool.active).sum()),
-               peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, focal=float(r.camera.fx))
+               peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, focal=float(r.camera.fx),
+               budget=r.budget)
     if seq.has_gt:
         a = compute_ate(seq.gt_trajectory(), r.trajectory, align="sim3")
         row["ate_cm"] = float(np.sqrt(np.mean(a.errors_m**2)) * 100)
@@ -76,6 +77,8 @@ def main() -> int:
                   f"{r['track_ms']:.0f} ms, keyframe step {r['keyframe_ms']:.0f} ms; BA {r['ba_s']:.1f} s, "
                   f"refinement {r['refine_s']:.1f} s; {r['gaussians']} Gaussians; peak RSS {r['peak_rss_mib']:.0f} MiB"
                   + (f"; ATE {r['ate_cm']:.2f} cm" if "ate_cm" in r else ""), flush=True)
+            print("  time budget (s, s/frame): " + ", ".join(f"{k} {v['s']:.1f} / {v['s_per_frame']:.3f}"
+                                                         for k, v in r["budget"].items()), flush=True)
     return 0
 
 

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from bench_dynamic import MOVED_COVER  # noqa: E402  (the `moved` criterion)
 
 
-def replay(rec_path: str, seq_dir: str, sets: list[str]) -> int:
+def replay(rec_path: str, seq_dir: str, sets: list[str], out: str | None = None) -> int:
     from rosejax.backend.rounds import remask_with_map
     from rosejax.io import open_sequence
     from rosejax.pipeline.offline import round_veto
@@ -41,7 +41,13 @@ def replay(rec_path: str, seq_dir: str, sets: list[str]) -> int:
     ctx = replay_context(rec, sets, log=lambda _: None)
     s, (r,) = rec.state, rec.args
     mcfg = dataclasses.replace(ctx.mcfg_rounds, map_veto=round_veto(ctx, r))
-    masks = remask_with_map(s.poses.tracked(), ctx.cache.rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg)
+    masks = remask_with_map(s.poses.tracked(), ctx.cache.rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg,
+                            ctx.person)
+    if out is not None:  # as a run folder's masks/ (benchmarks/bench_masks_real.py reads them)
+        (Path(out) / "masks").mkdir(parents=True, exist_ok=True)
+        for i, stem in enumerate(ctx.seq.stems):
+            m = masks.get(i, np.zeros(ctx.size[::-1], bool))
+            cv2.imwrite(str(Path(out) / "masks" / f"{stem}.png"), m.astype(np.uint8) * 255)
     size = ctx.size
     seq = open_sequence(seq_dir, size=size)
     ious, hits, visible, share = [], 0, 0, []
@@ -71,8 +77,9 @@ def main() -> int:
     ap.add_argument("rec", help="REC_DIR/mask_round_<r>.pkl of a run with --record REC_DIR")
     ap.add_argument("seq", help="the sequence folder (its GT masks)")
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
+    ap.add_argument("--out", help="also write the masks to OUT/masks/<stem>.png")
     args = ap.parse_args()
-    return replay(args.rec, args.seq, args.set)
+    return replay(args.rec, args.seq, args.set, args.out)
 
 
 if __name__ == "__main__":

@@ -2,18 +2,27 @@
 
     python -m rosejax.run SEQ_DIR [--config FILE.yaml] [--out DIR] [--set key=value ...]
     python -m rosejax.run --demo [--out DIR]
+    python -m rosejax.run SEQ_DIR --out DIR --resume      (continue a stopped run, same arguments)
 
 SEQ_DIR: a TUM / Bonn / Wild-SLAM folder, an image folder or a video file. Outputs (default
 ``runs/<sequence name>/``), all written into a temporary folder that is renamed at the end:
 trajectory.txt (TUM, camera-to-world, every input frame), intrinsics.json (input resolution),
-gaussians.ply, keyframes.txt, frames.txt, masks/<stem>.png (255 = dynamic), mesh.ply,
+gaussians.ply, keyframes.txt, frames.txt, masks/<stem>.png (255 = dynamic), masks_overlay.jpg, mesh.ply,
 config.yaml, log.txt, metrics.json (ATE when the sequence has ground truth).
+
+Stop and resume: SIGINT (Ctrl-C) or SIGTERM stops the run at the next frame with a checkpoint
+of its whole state in the hidden sibling ``.<DIR name>.checkpoint/`` (also written every
+``run.checkpoint_every`` keyframes and before each back-end stage) and exits with 130 / 143,
+writing no output folder; ``--resume`` continues from the checkpoint (refused, exit 2, when it
+was made with another sequence, config or code) to the outputs an uninterrupted run writes. A
+second signal aborts at once. See rosejax/pipeline/checkpoint.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 import sys
 import tempfile
@@ -126,10 +135,10 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
         metrics = dict(mode=result.mode, focal_source=result.focal_source, frames=n,
                        frames_tracked=int(result.frame_ok.sum()), keyframes=len(result.keyframes),
                        gaussians=int(len(idx)), tracking_failures=len(result.failures),
-                       fx=float(cam.fx), fy=float(cam.fy),
+                       fx=float(cam.fx), fy=float(cam.fy), models=result.models,
                        seconds_total=round(result.timings["total"], 2),
                        seconds_per_frame=round(result.timings["total"] / n, 3),
-                       timings={k: round(v, 2) for k, v in result.timings.items()})
+                       timings={k: round(v, 2) for k, v in result.timings.items()}, time_budget=result.budget)
         if seq.has_gt:
             from rosejax.eval import compute_ate
 
@@ -160,7 +169,26 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
                        f"{d.get('long_term', -1)} {d.get('refs', 0)} {d.get('backfilled', 0)} {d['ms']:.1f}"
                        for d in result.mask_log]
         (tmp / "log.txt").write_text("\n".join(log_lines + mask_lines) + "\n")
+        from rosejax.report import finish_run  # report.html + preview/: a failure warns, never fails the run
+        finish_run(tmp, result)
     return metrics
+
+
+def _checkpointer(args, seq, seq_dir, cfg: dict, out: Path, lines: list, log):
+    """The run's Checkpointer; ``--resume``: with the checkpoint it continues from (none, or one of
+    another sequence / config / code -> InputError)."""
+    from rosejax.pipeline import checkpoint
+
+    folder = checkpoint.checkpoint_dir(out)
+    fp = checkpoint.Fingerprint.of(checkpoint.sequence_id(seq_dir, args.demo, len(seq)), len(seq), cfg)
+    ck = checkpoint.Checkpointer(folder, fp, every=int(cfg["run"]["checkpoint_every"]), log_lines=lines)
+    if args.resume:
+        ck.resume = checkpoint.load_for(folder, fp)
+        lines[:0] = list(ck.resume.log_lines)
+    elif (folder / checkpoint.INFO_FILE).is_file():
+        log(f"note: {folder} holds a checkpoint of an earlier run; this run starts over and replaces it "
+            "(--resume continues it)")
+    return ck
 
 
 @cli_main
@@ -174,11 +202,20 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--record", metavar="DIR", help="save each back-end stage's input state in DIR (python -m "
                     "rosejax.replay DIR/<stage>.pkl reruns one)")
+    ap.add_argument("--resume", action="store_true", help="continue a stopped or killed run into --out from its "
+                    "checkpoint (the same sequence, --config and --set)")
+    ap.add_argument("--viz", choices=("rerun",), help="also record OUT/run.rrd for rerun's viewer "
+                    "(pip install 'rosejax[viz]'; python -m rosejax.viz OUT --connect URL streams one)")
     args = ap.parse_args(argv)
+    if args.viz:  # before the run, not after it: a missing extra is one line, at once
+        from rosejax.viz import require_rerun
+
+        require_rerun()
     if args.demo == bool(args.seq):
         raise InputError("expected a sequence folder or --demo (not both)")
     cfg = load_config(args.config, args.set)
     from rosejax.config.validate import validate_config
+    from rosejax.pipeline import checkpoint
     from rosejax.pipeline.context import open_configured
     from rosejax.pipeline.driver import run_slam
 
@@ -208,15 +245,30 @@ def main(argv=None) -> int:
             f"-> working {seq.size[0]}x{seq.size[1]}, format {seq.format}"
             + (", calibration given" if seq.calibration is not None else ", no calibration (self-calibrating)"))
         out = Path(args.out) if args.out else Path("runs") / seq.name
+        ckpt = _checkpointer(args, seq, seq_dir, cfg, out, lines, log)
         update, close = _progress_bar(not args.quiet and sys.stderr.isatty())
-        try:
-            result = run_slam(seq, cfg, log=log, progress=update, record=args.record)
-        finally:
-            close()
-        metrics = write_outputs(result, cfg, out, lines)
+        with checkpoint.StopSignals(log) as ckpt.stop:
+            try:
+                result = run_slam(seq, cfg, log=log, progress=update, record=args.record, checkpoints=ckpt)
+            except checkpoint.Stopped as stop:
+                close()
+                again = "python -m rosejax.run " + shlex.join([a for a in (sys.argv[1:] if argv is None else argv)
+                                                               if a != "--resume"] + ["--resume"])
+                print(f"{stop}; continue with: {again if len(again) <= 300 else 'the same command and --resume'}",
+                      file=sys.stderr, flush=True)
+                return stop.exit_code
+            finally:
+                close()
+            ckpt.stop.abort_on_signal()  # while the outputs are written: a signal aborts (nothing is left)
+            metrics = write_outputs(result, cfg, out, lines)
+        ckpt.remove()
     finally:
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
+    if args.viz:
+        from rosejax.viz import record_run
+
+        print(f"wrote {record_run(out)} (open with: rerun {out}/run.rrd)")
     summary = ", ".join(f"{k} {metrics[k]}" for k in ("frames_tracked", "keyframes", "gaussians", "fx",
                                                         "seconds_per_frame", "ate_sim3_cm") if k in metrics)
     print(f"wrote {out}/ ({summary})")

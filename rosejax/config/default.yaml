@@ -14,9 +14,11 @@ prior:                    # where the depth comes from
   depth: flow             # flow: two-view triangulation (monocular); sensor: the dataset's depth (RGB-D); files:
                           # SEQ/depth_prior
 init:                     # self-calibration and the two-view initialisation
-  calib_frames: 60        # frames at the start used to self-calibrate the focal length
+  calib_frames: 60        # self-calibration: reference frames of the pair search, spread over the whole clip
+  calib_pairs: 150        # ... and the most frame pairs it measures (gaps grow geometrically from 4 frames)
   calib_max_width: 640    # self-calibration runs at min(native, this) width
-  max_gap: 200            # the initialisation pair is searched within this many frames (slow starts: M3DGR needs 73)
+  max_gap: 200            # the initialisation pair is searched within this many frames of its first frame (slow
+                          # starts: M3DGR needs 73)
 flow:                     # the pipeline's optical flow
   preset: medium          # OpenCV DIS preset: ultrafast, fast, medium
 features:                 # semantic features (rosejax/features): provider + auto-encoder (Eq. 11)
@@ -56,6 +58,9 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   seg_band_px: 30.0       # graphcut: an object extends at most this far beyond its mask component
   seg_scale: 0.75         # graphcut: at this fraction of the working size
   seg_iters: 1            # graphcut: GrabCut iterations
+  person_segments: true   # people (selfie segmenter, fetched once) masked whole when moving; the band around them is
+                          # not motion
+  person_fraction: 0.3    # ... a person segment moves when this fraction of it carries motion evidence
   n_segments: 250         # superpixel: SLIC segments ...
   seg_fraction: 0.5       # ... dynamic when this fraction of their textured pixels has evidence
   track: true             # carry the mask along the flow (a mover that stops stays masked)
@@ -175,3 +180,6 @@ refine:                   # the global refinement and the offline mask rounds (r
 mesh:                     # the TSDF mesh of the outputs
   voxel: 0.02             # TSDF voxel as a fraction of the median keyframe depth
   enabled: true           # a mesh.ply of the keyframes' rendered depth is written
+run:                      # stopping and resuming a run (python -m rosejax.run SEQ --out DIR --resume)
+  checkpoint_every: 10    # keyframes between checkpoints of the whole state into DIR's sibling .<name>.checkpoint/
+                          # (0: none; a stop by SIGINT / SIGTERM checkpoints anyway)

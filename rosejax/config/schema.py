@@ -66,10 +66,11 @@ class PriorSettings:
 class InitSettings:
     """self-calibration and the two-view initialisation"""
 
-    calib_frames: int = _f(60, "frames at the start used to self-calibrate the focal length")
+    calib_frames: int = _f(60, "self-calibration: reference frames of the pair search, spread over the whole clip")
+    calib_pairs: int = _f(150, "... and the most frame pairs it measures (gaps grow geometrically from 4 frames)")
     calib_max_width: int = _f(640, "self-calibration runs at min(native, this) width")
-    max_gap: int = _f(200, "the initialisation pair is searched within this many frames (slow starts: M3DGR "
-                           "needs 73)")
+    max_gap: int = _f(200, "the initialisation pair is searched within this many frames of its first frame (slow "
+                           "starts: M3DGR needs 73)")
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,8 @@ MASKS_DOC: dict[str, str] = {
     "seg_band_px": "graphcut: an object extends at most this far beyond its mask component",
     "seg_scale": "graphcut: at this fraction of the working size",
     "seg_iters": "graphcut: GrabCut iterations",
+    "person_segments": "people (selfie segmenter, fetched once) masked whole when moving; the band around them is not motion",
+    "person_fraction": "... a person segment moves when this fraction of it carries motion evidence",
     "n_segments": "superpixel: SLIC segments ...",
     "seg_fraction": "... dynamic when this fraction of their textured pixels has evidence",
     "track": "carry the mask along the flow (a mover that stops stays masked)",
@@ -294,6 +297,14 @@ class MeshSettings:
     enabled: bool = _f(True, "a mesh.ply of the keyframes' rendered depth is written")
 
 
+@dataclass(frozen=True)
+class RunSettings:
+    """stopping and resuming a run (python -m rosejax.run SEQ --out DIR --resume)"""
+
+    checkpoint_every: int = _f(10, "keyframes between checkpoints of the whole state into DIR's sibling "
+                                   ".<name>.checkpoint/ (0: none; a stop by SIGINT / SIGTERM checkpoints anyway)")
+
+
 def _mask_config_class():
     from rosejax.frontend.masks import MaskConfig
 
@@ -321,6 +332,7 @@ class Settings:
     ba: BaSettings = _f(BaSettings(), BaSettings.__doc__)
     refine: RefineSettings = _f(RefineSettings(), RefineSettings.__doc__)
     mesh: MeshSettings = _f(MeshSettings(), MeshSettings.__doc__)
+    run: RunSettings = _f(RunSettings(), RunSettings.__doc__)
 
     @classmethod
     def from_dict(cls, cfg: dict) -> Settings:

@@ -58,9 +58,11 @@ def validate_config(cfg: dict) -> None:
     need(0 <= cfg["refine"]["opacity_reset"] < 1, "refine.opacity_reset", "an opacity in [0, 1) (0: off)")
     need(0 <= cfg["refine"]["prune_opacity"] < 1, "refine.prune_opacity", "an opacity in [0, 1)")
     need(cfg["refine"]["views"] in ("keyframes", "all"), "refine.views", "'keyframes' or 'all'")
+    need(cfg["run"]["checkpoint_every"] >= 0, "run.checkpoint_every", "a number of keyframes >= 0 (0: none)")
     need(isinstance(cfg["refine"]["max_views"], int) and cfg["refine"]["max_views"] >= 1,
          "refine.max_views", "an integer >= 1")
     need(cfg["init"]["calib_frames"] >= 2, "init.calib_frames", "an integer >= 2")
+    need(cfg["init"]["calib_pairs"] >= 1, "init.calib_pairs", "an integer >= 1")
     for key in ("lr_rotation", "lr_translation", "lr_exposure"):
         v = cfg["tracking"][key]
         need(math.isfinite(v) and 0 <= v < 1, f"tracking.{key}", "a step size in [0, 1)")

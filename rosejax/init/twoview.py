@@ -2,6 +2,9 @@
 
 1. **Partner frame** (:func:`select_second_frame`): the first frame after the start whose pair
    with it has enough median flow, inliers and parallax (:func:`rosejax.init.focal.pair_rejection`).
+   A clip whose camera waits or only turns at first starts where the parallax is
+   (:func:`find_start_pair`): candidate first frames in turn, each searched at growing gaps and
+   the gap then narrowed by bisection (a few pairs, not one per frame).
 2. **Focal** (when K is not given): self-calibrated from many pairs by
    :func:`rosejax.init.focal.estimate_focal` (:func:`initialize_from_video`).
 3. **Relative pose** (:func:`relative_pose`): 5-point essential matrix (USAC) and ``K^T F K`` as
@@ -37,13 +40,14 @@ import numpy as np
 import scipy.optimize
 
 from rosejax.backend.ba import REFINE_LOSS_SCALE_PX, rodrigues
-from rosejax.backend.tracks import PairGeometry, build_stars, pair_geometry, pair_observations
+from rosejax.backend.tracks import (MIN_FLOW_CONFIDENCE, PairGeometry, build_stars, pair_geometry,
+                                    pair_observations)
 from rosejax.errors import InputError
 from rosejax.frontend import flow as flowmod
 from rosejax.geometry import epipolar
 from rosejax.geometry.epipolar import fundamental_from_pose, intrinsics, signed_sampson
-from rosejax.init.focal import (MIN_INLIERS, MIN_MEDIAN_FLOW, FocalEstimate, estimate_focal,
-                                focal_from_stars, pair_rejection)
+from rosejax.init.focal import (MIN_INLIERS, MIN_MEDIAN_FLOW, SEARCH_MAX_FAILURES, FocalEstimate,
+                                estimate_focal, focal_from_stars, pair_rejection, search_gaps)
 from rosejax.init.triangulate import depth_confidence, triangulate_flow
 
 #: most residual evaluations of the robust pose refinement. Fixed: a bound on time; the 5
@@ -257,6 +261,94 @@ def select_second_frame(frames: Sequence[np.ndarray], first: int = 0, *,
     detail = f"; last tried frame {reasons[-1][0]}: {reasons[-1][1]}" if reasons else ""
     raise InputError(f"no frame in {first + 1}..{last} forms a pair with frame {first} that has "
                      f"enough parallax{detail}")
+
+
+def rotation_from_homography(H: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The rotation R of a pure-rotation homography H = K R K^-1 (pixels of view 0 -> view 1;
+    R: camera 0 -> camera 1), projected onto SO(3) (H is known up to scale and noise)."""
+    M = np.linalg.inv(K) @ np.asarray(H, np.float64) @ K
+    U, _, Vt = np.linalg.svd(M / np.cbrt(np.linalg.det(M)))
+    R = U @ Vt
+    return R if np.linalg.det(R) > 0 else U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+
+
+def rotation_between(rgb0: np.ndarray, rgb1: np.ndarray, K: np.ndarray, *,
+                     preset: str = flowmod.DEFAULT_PRESET, dis=None,
+                     seed: int = epipolar.RNG_SEED) -> np.ndarray | None:
+    """Rotation (3, 3) of camera 0 -> camera 1 for a camera that only turns, from the RANSAC
+    homography of the flow 0 -> 1 (None: too few confident correspondences or no model)."""
+    fl = flowmod.flow_with_check(rgb0, rgb1, preset=preset, dis=dis)
+    pts0, pts1, _ = epipolar.sample_correspondences(fl.flow, fl.confidence,
+                                                    min_confidence=MIN_FLOW_CONFIDENCE)
+    if len(pts0) < MIN_INLIERS:
+        return None
+    cv2.setRNGSeed(seed)
+    H, _ = cv2.findHomography(pts0, pts1, cv2.USAC_MAGSAC, epipolar.RANSAC_THRESHOLD_PX)
+    return None if H is None else rotation_from_homography(H, np.asarray(K, np.float64))
+
+
+def find_start_pair(frames: Sequence[np.ndarray | None], candidates: Sequence[int], *,
+                    max_gap: int | None = None, min_median_flow: float = MIN_MEDIAN_FLOW,
+                    preset: str = flowmod.DEFAULT_PRESET, dis=None,
+                    ) -> tuple[int, int, PairGeometry]:
+    """The first candidate frame (in the order given) with a partner within ``max_gap`` frames
+    whose pair has enough median flow, inliers and parallax: (first, second, its geometry).
+
+    Per candidate i: gaps from :func:`rosejax.init.focal.search_gaps` until a pair qualifies,
+    then bisection between the last gap that did not and the one that did, so the partner is
+    near the first frame that qualifies (the shortest baseline: the most overlap) in
+    O(log max_gap) pairs. A candidate is given up after SEARCH_MAX_FAILURES failed pairs in a
+    row (no model or too few inliers) after one with a model: no overlap left. ``frames[i]`` may be
+    None (unreadable). Raises InputError (one line) when no candidate qualifies.
+    """
+    n = len(frames)
+    dis = flowmod.make_dis(preset) if dis is None else dis
+    tried = 0
+
+    def test(i: int, j: int) -> tuple[str, PairGeometry | None]:
+        nonlocal tried
+        tried += 1
+        a, b = frames[i], frames[j]
+        if a is None or b is None:
+            return "skip", None
+        try:
+            geo = pair_geometry(a, b, (i, j), preset=preset, dis=dis)
+        except InputError:
+            return "failed", None
+        why = pair_rejection(geo, np.asarray(a).shape[1], min_median_flow)
+        if why is None:
+            return "ok", geo
+        return ("failed" if int(geo.fundamental.inliers.sum()) < MIN_INLIERS else "no"), geo
+
+    for i in candidates:
+        if not 0 <= i < n - 1 or frames[i] is None:
+            continue
+        last = n - 1 - i if max_gap is None else min(int(max_gap), n - 1 - i)
+        lo, found, failures, moved = 0, None, 0, False  # lo: the longest gap known not to qualify
+        for g in search_gaps(last, min_gap=1):
+            kind, geo = test(i, i + g)
+            if kind == "ok":
+                found = (g, geo)
+                break
+            failures = failures + 1 if kind == "failed" else 0
+            moved = moved or kind == "no"
+            if moved and failures >= SEARCH_MAX_FAILURES:
+                break
+            if kind == "no":
+                lo = g
+        if found is None:
+            continue
+        hi, geo_hi = found
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            kind, geo = test(i, i + mid)
+            if kind == "ok":
+                hi, geo_hi = mid, geo
+            else:
+                lo = mid
+        return i, i + hi, geo_hi
+    raise InputError(f"no frame pair has enough parallax to start the map ({tried} pairs from "
+                     f"{len(candidates)} start frames): the camera must move, not only turn, to start a map")
 
 
 def initialize_from_video(frames: Sequence[np.ndarray], K: np.ndarray | None = None, *,

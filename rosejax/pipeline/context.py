@@ -66,18 +66,38 @@ class RunLog:
         self.timings: dict[str, float] = {"init": 0.0, "flow": 0.0, "step_track": 0.0, "step_map": 0.0, "ba": 0.0,
                                           "refine": 0.0}
         self.frame_ms: dict[str, list[float]] = {k: [] for k in self.FRAME_KEYS}
+        self._inner: list[float] = []  # the open stages' time spent in stages inside them
 
     @contextlib.contextmanager
     def stage(self, name: str, frame_key: str | None = None):
-        """Adds the block's seconds to timings[name] (and its milliseconds to frame_ms[frame_key])."""
+        """Adds the block's seconds to timings[name] (and its milliseconds to frame_ms[frame_key]).
+        A stage inside another is that stage's time only: the outer one gets the rest, so the
+        stages add up to no more than the run (the time budget)."""
         t0 = time.perf_counter()
+        self._inner.append(0.0)
         try:
             yield
         finally:
             dt = time.perf_counter() - t0
-            self.timings[name] = self.timings.get(name, 0.0) + dt
+            own = dt - self._inner.pop()
+            if self._inner:
+                self._inner[-1] += dt
+            self.timings[name] = self.timings.get(name, 0.0) + own
             if frame_key is not None:
                 self.frame_ms[frame_key].append(1000 * dt)
+
+    def budget(self, n_frames: int) -> tuple[dict, str]:
+        """The time budget: stage -> {"s", "s_per_frame"} (the stages, then "online": until the
+        last frame was tracked and masked, and "total"), and its one-line summary."""
+        stages = {k: v for k, v in self.timings.items() if k not in ("online", "total") and v > 0}
+        order = sorted(stages, key=stages.get, reverse=True)
+        for k in ("online", "total"):
+            if k in self.timings:
+                order.append(k)
+        n = max(n_frames, 1)
+        table = {k: {"s": round(self.timings[k], 2), "s_per_frame": round(self.timings[k] / n, 4)} for k in order}
+        line = "time budget (s/frame): " + ", ".join(f"{k} {table[k]['s_per_frame']:.3f}" for k in order)
+        return table, line
 
     def __call__(self, msg: str) -> None:
         self.log(msg)
@@ -98,6 +118,8 @@ class Context:
     dis: cv2.DISOpticalFlow
     log: RunLog
     progress: Callable | None = None
+    #: the person segmenter of M_seg (masks.person_segments; None: off or its model unavailable)
+    person: Callable | None = None
     #: folder the stages' inputs are recorded into (None: not recorded); see rosejax.pipeline.replay
     record: Path | None = None
     t_start: float = field(default_factory=time.perf_counter)
@@ -154,10 +176,16 @@ def build_context(seq: Sequence, cfg: dict, log=print, progress=None, record=Non
         raise InputError(f"{Path(seq.path) / DEPTH_PRIOR_DIR}: prior.depth=files but the folder does not exist")
     params, rparams = step_params(cfg, semantic=bool(cfg["features"]["enabled"]))
     runlog = log if isinstance(log, RunLog) else RunLog(log)
+    masks = cfg["masks"]
+    person = None
+    if masks["enabled"] and masks["person_segments"]:
+        from rosejax.features.person import make_person_segmenter
+
+        person = make_person_segmenter(log=runlog)
     return Context(seq=seq, cfg=cfg, mode=MODES[mode_cfg], size=tuple(seq.size), px=seq.size[0] / REFERENCE_WIDTH,
                    params=params, rparams=rparams, mcfg=mask_config(cfg), mcfg_rounds=mask_config(cfg, "rounds"),
                    cache=FrameCache(seq, runlog), dis=flowmod.make_dis(cfg["flow"]["preset"]), log=runlog,
-                   progress=progress, record=None if record is None else Path(record))
+                   progress=progress, person=person, record=None if record is None else Path(record))
 
 
 def prior_depth(ctx: Context, i: int) -> np.ndarray | None:

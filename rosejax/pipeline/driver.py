@@ -4,7 +4,9 @@ bundle adjustment, refinement, offline mask rounds) and the result.
 
 Every stage is a function ``stage(ctx, state) -> state`` over the explicit :class:`RunState`
 (``rosejax.pipeline.records``); with ``record`` set, each back-end stage's input is saved and can
-be replayed alone (``rosejax.pipeline.replay``).
+be replayed alone (``rosejax.pipeline.replay``). With ``checkpoints`` (a
+:class:`rosejax.pipeline.checkpoint.Checkpointer`) the state is checkpointed between frames and
+between back-end stages, a stop request is honoured there, and a run resumes from a checkpoint.
 """
 
 from __future__ import annotations
@@ -16,14 +18,32 @@ from rosejax.pipeline.outputs import RunResult, run_result
 from rosejax.pipeline.replay import backend_stages, run_stage
 
 
-def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None) -> RunResult:
+def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, checkpoints=None) -> RunResult:
     """The whole job on an opened sequence. ``progress(i, n, info)`` is called after every frame;
-    ``record``: a folder where each back-end stage's input state is saved (``<stage>.pkl``)."""
+    ``record``: a folder where each back-end stage's input state is saved (``<stage>.pkl``);
+    ``checkpoints``: a Checkpointer (its ``resume``: the checkpoint to continue from). A stop
+    request -> :class:`rosejax.pipeline.checkpoint.Stopped` once the state is checkpointed."""
     ctx = build_context(seq, cfg, log=log, progress=progress, record=record)
-    s = online.start(ctx)
-    for t in range(s.front.kf + 1, ctx.n):
-        s = online.process_frame(ctx, s, t)
-    s = online.finish(ctx, s)
-    for name, args in backend_stages(ctx):  # bundle_adjust, refine, mask_round_1..N, result
+    ck = checkpoints
+    if ck is not None and ck.resume is not None:
+        ctx, s, t0, done = ck.restore(ctx)
+    else:
+        s = online.start(ctx)
+        t0, done = s.front.kf + 1, None
+        if ck is not None:
+            ck.boundary(ctx, s, t0, None)
+    if done is None:
+        for t in range(t0, ctx.n):
+            n_kf = len(s.keyframes)
+            s = online.process_frame(ctx, s, t)
+            if ck is not None:
+                ck.boundary(ctx, s, t + 1, None, keyframe_added=len(s.keyframes) > n_kf)
+        s = online.finish(ctx, s)
+        done = 0
+    stages = backend_stages(ctx)  # bundle_adjust, refine, mask_round_1..N, result
+    for k in range(done, len(stages)):
+        name, args = stages[k]
+        if ck is not None:  # ("result" only renders: no periodic checkpoint before it)
+            ck.boundary(ctx, s, ctx.n, k, periodic=name != "result")
         s = run_stage(ctx, name, s, *args)
     return run_result(ctx, s)

@@ -205,15 +205,17 @@ def mask_round(ctx: Context, s: RunState, r: int) -> RunState:
     t0 = time.perf_counter()
     with ctx.log.stage("remask"):
         mcfg = dataclasses.replace(ctx.mcfg_rounds, map_veto=round_veto(ctx, r))
-        new = remask_with_map(s.poses.tracked(), ctx.cache.rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg)
+        new = remask_with_map(s.poses.tracked(), ctx.cache.rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg,
+                               ctx.person)
         n_before = int(jnp.sum(s.pool.active))
         kf_new = {k: new[k] for k in s.keyframes.frames if k in new}
         s = apply_mask_edits(ctx, s, kf_new, mask_confidence=True, poses=s.poses.c2w, log=False)
         removed = n_before - int(jnp.sum(s.pool.active))
         s = dataclasses.replace(s, masks={**s.masks, **new})
-        t1 = time.perf_counter()
-        last = r == rounds - 1
-        iters = int(ctx.cfg["refine"]["final_iters" if last else "remask_iters"])
+    t1 = time.perf_counter()
+    last = r == rounds - 1
+    iters = int(ctx.cfg["refine"]["final_iters" if last else "remask_iters"])
+    with ctx.log.stage("refine_rounds"):
         s = refine(ctx, s, iters, r + 1, reset=last, final=last)
     ctx.log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "
             f"(mean dynamic {np.mean([m.mean() for m in new.values()]):.1%}), {removed} Gaussians seeded inside "

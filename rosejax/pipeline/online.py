@@ -12,6 +12,7 @@ map is in the step. Deterministic: fixed RANSAC seeds, PRNG keys derived from th
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import cv2
 import equinox as eqx
@@ -122,8 +123,8 @@ def start(ctx: Context) -> RunState:
     model, the empty map; then the first frame is masked and mapped as the first keyframe."""
     cv2.setRNGSeed(RANSAC_SEED)  # OpenCV's RANSAC (PnP, F) draws from its global generator
     with ctx.log.stage("init"):
-        camera, focal_source = estimate_camera(ctx)
-        first, kf_depth, kf_weight, depth_scale = first_keyframe_depth(ctx, camera)
+        camera, focal_source, hints = estimate_camera(ctx)
+        first, kf_depth, kf_weight, depth_scale = first_keyframe_depth(ctx, camera, hints)
     with ctx.log.stage("features"):
         semantic, feature_dim = semantic_model(ctx, first)
     slam = init_state(camera, ctx.n, int(ctx.cfg["keyframes"]["ring_size"]), feature_dim=feature_dim,
@@ -142,7 +143,64 @@ def start(ctx: Context) -> RunState:
     s = dataclasses.replace(s, poses=s.poses.with_frame(first, np.eye(4), first, np.eye(4)),
                             front=dataclasses.replace(s.front, kf_weight=kf_weight * static0))
     ctx.log(f"frame {first}: first keyframe, {int(out.n_active)} Gaussians")
-    return s
+    return track_before_start(ctx, s, first, static0)
+
+
+def track_before_start(ctx: Context, s: RunState, first: int, static0: np.ndarray) -> RunState:
+    """Poses and masks of the frames before the first keyframe (the camera waited or only turned
+    until the map could start), from frame first - 1 back to 0.
+
+    Pose: PnP of the flow from the first keyframe against its pseudo-depth (tracking back from the
+    map, as the forward frames are tracked); where PnP fails (the view has left the keyframe's),
+    the rotation of the homography of the flow from the frame after it, chained (near-pure
+    rotation: the reason such frames have no parallax). Each frame's reference is the first
+    keyframe, so the back end moves it with that keyframe; PnP-tracked frames join its bundle
+    adjustment views. Masks: a second masker fed in reverse, frame first - k as first + k, so that
+    its window, tracks and ages run forward in time as it expects."""
+    if first <= 0:
+        return s
+    from rosejax.init.twoview import rotation_between
+
+    K = np.asarray(s.camera.K, np.float64)
+    kf_rgb = ctx.cache.rgb(first)
+    depth, weight = s.front.kf_depth, s.front.kf_weight
+    main_masker, main_log = s.masker, s.mask_log
+    pre = type(main_masker)(K, ctx.size, ctx.mcfg)
+    pre.add_keyframe(first, kf_rgb, depth * static0, np.eye(4))
+    s = dataclasses.replace(s, masker=pre, mask_log=())
+    s, _ = motion_mask(ctx, s, first, kf_rgb, np.eye(4))  # the keyframe opens the reversed window
+    poses, views = s.poses, dict(s.front.extra_views)
+    w2c_next, rgb_next, n_pnp, n_rot = np.eye(4), kf_rgb, 0, 0
+    for t in range(first - 1, -1, -1):
+        rgb = ctx.cache.rgb(t)
+        if rgb is None:
+            continue
+        with ctx.log.stage("flow", "flow"):
+            fl = flowmod.flow_with_check(kf_rgb, rgb, preset=ctx.cfg["flow"]["preset"], dis=ctx.dis)
+            guess = frontend.pnp_guess(depth, weight, fl, K, w2c_next)  # the keyframe is the world frame
+            if guess.ok:
+                w2c, n_pnp = guess.T_rt, n_pnp + 1
+            else:
+                R = rotation_between(rgb_next, rgb, K, preset=ctx.cfg["flow"]["preset"], dis=ctx.dis)
+                R4 = np.eye(4)
+                R4[:3, :3] = np.eye(3) if R is None else R
+                w2c, n_rot = R4 @ w2c_next, n_rot + 1
+        s, mask_t = motion_mask(ctx, s, 2 * first - t, rgb, w2c)
+        if ctx.uses_ba and guess.ok:
+            g_obs, g_use = grid_observations(fl)
+            g_use = g_use & ~point_in_mask(mask_t, g_obs)  # not on a mover in t
+            views[first] = views.get(first, ()) + ((t, g_obs, g_use),)
+        poses = poses.with_frame(t, w2c, first, np.eye(4))
+        w2c_next, rgb_next = w2c, rgb
+    before = {2 * first - e["frame"]: e for e in s.mask_log if e["frame"] != first}
+    for v, m in pre.masks.items():
+        if v > first:
+            main_masker.masks[2 * first - v] = m
+    log = tuple(dict(before[t], frame=t) for t in sorted(before)) + main_log
+    ctx.log(f"frames 0-{first - 1} before the first keyframe: {n_pnp} tracked back from it by PnP, {n_rot} "
+            "posed by rotation from homographies")
+    return dataclasses.replace(s, masker=main_masker, mask_log=log, poses=poses,
+                               front=dataclasses.replace(s.front, extra_views=views))
 
 
 def add_keyframe(ctx: Context, s: RunState, i: int, w2c_guess, depth, weight, *, track: bool, iters: int,
@@ -202,7 +260,8 @@ def motion_mask(ctx: Context, s: RunState, t: int, rgb: np.ndarray, w2c_guess) -
             if bool(over):
                 d_map, c_map, _ = map_view(s.pool, w2c, cam_mask, s.capacity)
             d_map, c_map = np.asarray(d_map), np.asarray(c_map).astype(np.uint8)
-        res = s.masker(t, rgb, w2c_guess, d_map, c_map)
+        person = ctx.person(rgb) if ctx.person is not None else None
+        res = s.masker(t, rgb, w2c_guess, d_map, c_map, person)
     res.stats["ms"] = ctx.log.frame_ms["mask"][-1]
     s = dataclasses.replace(s, mask_log=s.mask_log + (dict(frame=t, **res.stats),))
     if res.changed:
@@ -352,7 +411,9 @@ def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
 
 
 def finish(ctx: Context, s: RunState) -> RunState:
-    """After the last frame: the masker's online masks become the run's mask store."""
+    """After the last frame: the masker's online masks become the run's mask store; the online
+    part's time (every frame tracked, its pose and mask written) is timed as "online"."""
+    ctx.log.timings["online"] = time.perf_counter() - ctx.t_start
     if int(s.poses.ok.sum()) < 2:
         raise InputError(f"{ctx.seq.path}: fewer than 2 usable frames")
     if float(ctx.cfg["mapping"]["carve"]) > 0:

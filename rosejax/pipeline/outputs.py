@@ -40,6 +40,10 @@ class RunResult:
     #: (H, W, 3) uint8 PCA picture of the rendered semantic features at each keyframe
     semantics: list = field(default_factory=list)
     feature_provider: str = "off"
+    #: the learned model files the run used: key -> "package==version sha256"
+    models: dict = field(default_factory=dict)
+    #: the time budget: stage -> {"s", "s_per_frame"} (RunLog.budget)
+    budget: dict = field(default_factory=dict)
 
 
 def feature_pictures(feats: list[np.ndarray], n_sample: int = 20000, seed: int = 0) -> list[np.ndarray]:
@@ -84,12 +88,25 @@ def run_result(ctx: Context, s: RunState) -> RunResult:
     """The run's result: trajectory, map, masks, the final renders, timings."""
     import time
 
-    kf_depths, kf_feats = keyframe_renders(s)
+    with ctx.log.stage("final_renders"):
+        kf_depths, kf_feats = keyframe_renders(s)
     ctx.log.timings["total"] = time.perf_counter() - ctx.t_start
+    budget, line = ctx.log.budget(ctx.n)
+    ctx.log(line)
     ok = s.poses.ok
     return RunResult(sequence=ctx.seq, camera=s.camera, trajectory=Trajectory(ctx.seq.timestamps[ok], s.poses.c2w[ok]),
                      frame_ok=ok, keyframes=s.keyframes.frames, pool=s.pool, kf_depths=kf_depths, kf_c2w=s.kf_c2w(),
                      mode=ctx.mode, focal_source=s.focal_source, timings=ctx.log.timings, capacity=s.capacity,
                      failures=list(s.front.failures), frame_ms=ctx.log.frame_ms, masks=s.masks,
                      mask_log=list(s.mask_log), semantics=feature_pictures(kf_feats) if kf_feats else [],
-                     feature_provider=s.semantic[0].name if s.semantic is not None else "off")
+                     feature_provider=s.semantic[0].name if s.semantic is not None else "off",
+                     models=models_used(ctx, s), budget=budget)
+
+
+def models_used(ctx: Context, s: RunState) -> dict:
+    """key -> "package==version sha256:..." of each learned model file the run used."""
+    from rosejax.models import MODELS
+
+    used = (["selfie"] if ctx.person is not None else []) + (
+        ["dino"] if s.semantic is not None and s.semantic[0].name == "dino" else [])
+    return {k: f"{MODELS[k].requirement} sha256:{MODELS[k].sha256}" for k in used}

@@ -633,3 +633,68 @@ def test_remask_with_a_static_map_finds_the_walker():
     iou = np.mean([_iou(got[t], seq.masks[t]) for t in later])
     false_pos = np.mean([(got[t] & ~seq.masks[t]).mean() for t in later])
     assert iou > 0.45 and false_pos < 0.08, (iou, false_pos)
+
+
+# --- person segments (masks.person_segments) ---------------------------------------------------
+
+
+def _people_scene():
+    """A 320x240 frame: a person segment (x 100-140), motion evidence on 30 % of it, evidence in
+    the band beside it (disoccluded wall, x 145-165) and a far evidence blob (x 260-290)."""
+    from rosejax.frontend.masks.config import MaskConfig, MaskGeometry
+
+    cfg = MaskConfig()
+    K = np.array([[250.0, 0, 160], [0, 250.0, 120], [0, 0, 1]])
+    geom = MaskGeometry.of(K, (320, 240), cfg)
+    prob = np.zeros((240, 320), np.float32)
+    prob[40:220, 100:141] = 0.9
+    evidence = np.zeros((240, 320), bool)
+    evidence[40:94, 100:141] = True  # 30 % of the person
+    wall = np.zeros_like(evidence)
+    wall[60:200, 145:166] = True
+    wall[60:80, 166:230] = True  # the uncovered wall reaches beyond the band
+    far = np.zeros_like(evidence)
+    far[100:140, 260:291] = True
+    return cfg, geom, prob, evidence, wall, far
+
+
+def test_a_moving_person_is_masked_whole_and_the_band_beside_them_is_not_motion():
+    from rosejax.frontend.masks.objects import with_people
+
+    cfg, geom, prob, evidence, wall, far = _people_scene()
+    person = prob >= 0.5
+    held = np.zeros_like(evidence)
+    held[40:160, 100:141] = True  # the mask (graph cut, track) holds 2/3 of the person
+    mask_in = held | wall | far
+    out, share = with_people(cfg, geom, mask_in, prob, evidence)
+    assert out[person].all()  # whole, though the evidence covered 30 % and the mask 2/3
+    assert not out[60:200, 150:230].any()  # the wall beyond the edge zone is dropped, beyond the band too
+    assert out[far].all()  # evidence away from people is left alone
+    assert share == pytest.approx(person.mean())
+
+
+def test_a_person_shaped_static_object_is_not_masked_whole():
+    """The segmenter outlines a teddy bear too: false evidence on 30 % of it, and a mask holding
+    only that, must not mask all of it; the band rule may only remove mask pixels."""
+    from rosejax.frontend.masks.objects import with_people
+
+    cfg, geom, prob, evidence, wall, far = _people_scene()
+    out, share = with_people(cfg, geom, evidence | far, prob, evidence)
+    assert share == 0.0 and np.array_equal(out, evidence | far)
+    assert not (out & ~(evidence | far)).any()
+
+
+def test_a_still_person_and_no_segmenter_leave_the_mask_as_it_is():
+    from rosejax.frontend.masks.objects import with_people
+
+    cfg, geom, prob, evidence, wall, far = _people_scene()
+    little = np.zeros_like(evidence)
+    little[40:50, 100:141] = True  # 5.6 % of the person: below person_fraction
+    mask_in = little | wall | far
+    out, share = with_people(cfg, geom, mask_in, prob, little)
+    assert np.array_equal(out, mask_in) and share == 0.0
+    out, share = with_people(cfg, geom, mask_in, None, little)
+    assert np.array_equal(out, mask_in) and share == 0.0
+    off = __import__("dataclasses").replace(cfg, person_segments=False)
+    out, _ = with_people(off, geom, evidence | wall, prob, evidence)
+    assert np.array_equal(out, evidence | wall)

@@ -49,3 +49,24 @@ def test_keyframe_store_edits_a_mask_and_optionally_the_confidence():
     np.testing.assert_array_equal(b.get(9).confidence, static)
     np.testing.assert_array_equal(store.get(9).static, ones)  # the original is untouched
     assert store.get(9).rgb_u8().max() == 128 and store.get(4).rgb_u8().max() == 0
+
+
+def test_runlog_nested_stages_are_disjoint_and_the_budget_adds_up(monkeypatch):
+    from rosejax.pipeline import context as ctxmod
+
+    clock = iter([0.0, 1.0, 4.0, 10.0, 10.0, 12.0])  # refine [0, 10] holds reseed [1, 4]; ba [10, 12]
+    monkeypatch.setattr(ctxmod.time, "perf_counter", lambda: next(clock))
+    log = ctxmod.RunLog(lambda m: None)
+    with log.stage("refine"):
+        with log.stage("reseed", "flow"):
+            pass
+    with log.stage("ba"):
+        pass
+    assert log.timings["refine"] == 7.0 and log.timings["reseed"] == 3.0 and log.timings["ba"] == 2.0
+    assert log.frame_ms["flow"] == [3000.0]
+    log.timings["total"] = 12.0
+    table, line = log.budget(4)
+    assert list(table) == ["refine", "reseed", "ba", "total"]  # largest first, the total last
+    assert table["refine"] == {"s": 7.0, "s_per_frame": 1.75} and table["total"]["s_per_frame"] == 3.0
+    assert sum(v["s"] for k, v in table.items() if k != "total") == table["total"]["s"]
+    assert line.startswith("time budget (s/frame): refine 1.750") and "total 3.000" in line

@@ -49,6 +49,13 @@ class MaskConfig:
     seg_scale: float = 0.75
     #: graphcut: GrabCut iterations
     seg_iters: int = 1
+    #: person segments (the selfie segmenter, rosejax.features.person) are M_seg's segments of
+    #: people: a person segment on which the frame's fresh motion evidence covers ``person_fraction`` of the
+    #: pixels is masked whole, and evidence in the band around it (seg_band_px) outside it is
+    #: dropped: the background a walker uncovers or passes in front of is not motion. Off, or the
+    #: model unavailable: the colour segments of ``segments`` alone
+    person_segments: bool = True
+    person_fraction: float = 0.3
     #: superpixel: segments, and the fraction of a segment that must carry motion evidence
     n_segments: int = 250
     seg_fraction: float = 0.5
@@ -142,6 +149,7 @@ def validate_mask_config(cfg: MaskConfig) -> None:
     need(np.isfinite(cfg.map_scale) and 0.1 <= cfg.map_scale <= 1.0, "map_scale", "a fraction in [0.1, 1]")
     need(8 <= cfg.n_segments <= 5000, "n_segments", "an integer in 8..5000")
     need(0.0 < cfg.seg_fraction <= 1.0, "seg_fraction", "a fraction in (0, 1]")
+    need(0.0 < cfg.person_fraction <= 1.0, "person_fraction", "a fraction in (0, 1]")
     need(0.0 < cfg.track_fraction <= 1.0, "track_fraction", "a fraction in (0, 1]")
     need(np.isfinite(cfg.depth_tolerance) and 0.0 <= cfg.depth_tolerance <= 10.0, "depth_tolerance",
          "a fraction in [0, 10] (0: off)")

@@ -21,7 +21,7 @@ from rosejax.frontend.masks.backfill import BackfillHistory, backfill_movers, re
 from rosejax.frontend.masks.config import MaskConfig, MaskGeometry, validate_mask_config
 from rosejax.frontend.masks.evidence import frame_evidence, map_agrees, reference_evidence
 from rosejax.frontend.masks.maskops import dilate_disc
-from rosejax.frontend.masks.objects import segment_evidence, whole_objects
+from rosejax.frontend.masks.objects import segment_evidence, whole_objects, with_people
 from rosejax.frontend.masks.references import KeyframeView, WindowFrame, choose_references, keyframe_view
 from rosejax.frontend.masks.tracks import TrackState, carry_track, smoothed_lab, update_track
 
@@ -90,10 +90,11 @@ class MotionMasker:
         self.state.keyframes.append(keyframe_view(self.geom, frame, rgb, depth, w2c))
 
     def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
-                 map_rgb: np.ndarray | None = None) -> MaskResult:
+                 map_rgb: np.ndarray | None = None, person: np.ndarray | None = None) -> MaskResult:
         """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (h, w) of the static map
-        at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0). A map
-        view of another size than the frame's is resized to it (:func:`resized_map`)."""
+        at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0; person
+        (H, W) float32 the person probability of the segmenter, or None). A map view of another
+        size than the frame's is resized to it (:func:`resized_map`)."""
         cfg, geom, st = self.cfg, self.geom, self.state
         t0 = time.perf_counter()
         depth, map_rgb = resized_map(geom, depth, map_rgb)
@@ -124,6 +125,9 @@ class MotionMasker:
         lab_prev = st.backfill.lab.get(prev[0]) if fl is not None else None
         mask, track.snapshot = whole_objects(cfg, geom, rgb, evidence_mask, carried.rest, st.track.snapshot, fl,
                                              lab_prev, lab_img)
+        # this frame's own evidence votes, not the carried track: a static object the track once
+        # confirmed (a pose error) must not make a person-shaped one (the teddy) a mover for good
+        mask, people = with_people(cfg, geom, mask, person, fresh)
         st.track = track
         changed = backfill_movers(cfg, geom, st.backfill, st.masks, t, mask, evidence_mask, fresh, carried.strength,
                                   track.count, carried.count, fl) if cfg.backfill else {}
@@ -131,6 +135,6 @@ class MotionMasker:
         st.masks[t] = mask
         stats = {"dynamic": float(mask.mean()), "global": float(m_global.mean()), "evidence": float(raw.mean()),
                  "track": float((carried.strength >= 0.5).mean()), "refs": len(refs.views),
-                 "long_term": refs.long_term, "segments": n_seg, "backfilled": len(changed),
+                 "long_term": refs.long_term, "segments": n_seg, "people": people, "backfilled": len(changed),
                  "ms": 1000 * (time.perf_counter() - t0)}
         return MaskResult(mask, refs.long_term, stats, changed)

@@ -24,7 +24,7 @@ from rosejax.core.constants import REFERENCE_WIDTH
 from rosejax.frontend import flow as flowmod
 from rosejax.frontend.masks.backfill import BACKFILL_MAX_LAB_DISTANCE
 from rosejax.frontend.masks.config import MaskConfig, MaskGeometry
-from rosejax.frontend.masks.maskops import carried_lab_distance, carry, drop_small
+from rosejax.frontend.masks.maskops import carried_lab_distance, carry, dilate_disc, drop_small
 
 #: superpixels are computed at this fraction of the working size (SLIC is the costliest part).
 #: Fixed: a speed knob of the 'superpixel' mode only
@@ -249,3 +249,56 @@ def whole_objects(cfg: MaskConfig, geom: MaskGeometry, rgb: np.ndarray, evidence
     # (flow false alarms); a mover come to rest that the map absorbed stays (the chair)
     mask |= evidence & rest
     return mask, new_snapshot
+
+
+#: a pixel is on a person where the selfie segmenter's probability is at least this. Fixed: the
+#: model's own decision boundary
+PERSON_PROB: float = 0.5
+#: a moving person is masked whole only where the mask already holds this fraction of their
+#: segment: the segmenter also outlines person-shaped static things (a teddy bear), on which a
+#: few frames of false evidence must not mask the whole object; a walker's mask holds most of
+#: them, and the segment fills its holes. Fixed: a majority, the segment's own test
+PERSON_FILL: float = 0.5
+#: the segmenter's outline is a few pixels off at 256x256 (a leg's edge, a hand): evidence this
+#: close to a moving person segment (pixels at 320 wide) is the person's. Fixed: the model's
+#: resolution, not the scene's
+PERSON_EDGE_PX: float = 4.0
+
+
+def person_segments(geom: MaskGeometry, prob: np.ndarray, evidence: np.ndarray, mask: np.ndarray,
+                    fraction: float, min_pixels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The moving people of a frame -> (movers, their edge zone, the movers to fill), (H, W) bool
+    each: the 8-connected segments of ``prob >= PERSON_PROB`` (at least ``min_pixels``) on which
+    the motion ``evidence`` covers ``fraction`` of the pixels, those grown by PERSON_EDGE_PX, and
+    those of them that ``mask`` covers by PERSON_FILL."""
+    persons = drop_small(prob >= PERSON_PROB, min_pixels)
+    if not persons.any():
+        return persons, persons, persons
+    n, lab = cv2.connectedComponents(persons.astype(np.uint8), connectivity=8)
+    area = np.maximum(np.bincount(lab.ravel(), minlength=n), 1)
+    moving = np.bincount(lab[evidence & persons], minlength=n) >= fraction * area
+    moving[0] = False
+    fill = moving & (np.bincount(lab[mask & persons], minlength=n) >= PERSON_FILL * area)
+    movers = moving[lab]
+    return movers, dilate_disc(movers, int(round(PERSON_EDGE_PX * geom.px))), fill[lab]
+
+
+def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.ndarray | None,
+                evidence: np.ndarray) -> tuple[np.ndarray, float]:
+    """M_seg's people (masks.person_segments): every mask component outside a moving person's
+    edge zone that reaches into the band of seg_band_px around them is dropped: the background a
+    walker uncovers or passes in front of is what the flow tests flag (and the track carries)
+    there, not a mover; a moving person that the mask already holds by PERSON_FILL is masked
+    whole. -> (mask, fraction of the image that the filled people cover)."""
+    if prob is None or not cfg.person_segments:
+        return mask, 0.0
+    movers, edge, fill = person_segments(geom, prob, evidence, mask, cfg.person_fraction, geom.min_pixels)
+    if not movers.any():
+        return mask, 0.0
+    band = dilate_disc(movers, int(round(cfg.seg_band_px * geom.px))) & ~edge
+    rest = mask & ~edge
+    n, lab = cv2.connectedComponents(rest.astype(np.uint8), connectivity=8)
+    near = np.zeros(n, bool)
+    near[np.unique(lab[band & rest])] = True
+    near[0] = False
+    return (rest & ~near[lab]) | (mask & edge) | fill, float(fill.mean())
