@@ -170,7 +170,7 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
                        for d in result.mask_log]
         (tmp / "log.txt").write_text("\n".join(log_lines + mask_lines) + "\n")
         from rosejax.report import finish_run  # report.html + preview/: a failure warns, never fails the run
-        finish_run(tmp, result)
+        finish_run(tmp, result, title=out.name)
     return metrics
 
 

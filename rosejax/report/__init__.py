@@ -21,13 +21,14 @@ REPORT_FILE = "report.html"
 MASK_OVERVIEW_FILE = "masks_overlay.jpg"
 
 
-def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
-    """Write the report of ``run_dir`` to ``out`` (default RUN_DIR/report.html) atomically."""
+def write_report(run_dir: str | Path, out: str | Path | None = None, title: str = "") -> Path:
+    """Write the report of ``run_dir`` to ``out`` (default RUN_DIR/report.html) atomically;
+    ``title``: the run's name (default the folder's)."""
     from rosejax.io.trajectory import atomic_write_text
     from rosejax.report.build import build_html
     from rosejax.report.rundir import read_run_dir
 
-    run = read_run_dir(run_dir)
+    run = read_run_dir(run_dir, title)
     out = Path(out) if out is not None else run.path / REPORT_FILE
     atomic_write_text(out, build_html(run))
     out.chmod(0o644)  # the atomic writer's temporary file is private (mkstemp): a report is for sharing
@@ -50,7 +51,7 @@ def write_mask_overview(run_dir: str | Path) -> Path | None:
     return out
 
 
-def finish_run(run_dir: str | Path, result, warn=None) -> Path | None:
+def finish_run(run_dir: str | Path, result, warn=None, title: str = "") -> Path | None:
     """Save the run's previews and write its report; a failure is one warning line, not an error."""
     from rosejax.report.extras import save_previews
 
@@ -64,7 +65,7 @@ def finish_run(run_dir: str | Path, result, warn=None) -> Path | None:
     except Exception as err:  # noqa: BLE001 - as the previews
         warn(f"warning: {MASK_OVERVIEW_FILE} not written ({err.__class__.__name__}: {str(err)[:120]})")
     try:
-        return write_report(run_dir)
+        return write_report(run_dir, title=title)
     except Exception as err:  # noqa: BLE001 - never fail a finished run over its report
         warn(f"warning: report.html not written ({err.__class__.__name__}: {str(err)[:120]}); "
              f"retry with python -m rosejax.report {run_dir}")

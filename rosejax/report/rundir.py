@@ -48,10 +48,12 @@ class RunDir:
     log_lines: list[str] = field(default_factory=list)
     groundtruth: Trajectory | None = None
     source: dict = field(default_factory=dict)
+    #: the run's name where the folder's is not (a run writes its report in a temporary folder)
+    title: str = ""
 
     @property
     def name(self) -> str:
-        return self.path.resolve().name
+        return self.title or self.path.resolve().name
 
     def file(self, *parts: str) -> Path:
         return self.path.joinpath(*parts)
@@ -113,7 +115,7 @@ def check_run_dir(path: Path, required=REQUIRED) -> Path:
     return path
 
 
-def read_run_dir(path: str | Path) -> RunDir:
+def read_run_dir(path: str | Path, title: str = "") -> RunDir:
     """Read a run folder; missing or malformed required files raise a one-line InputError."""
     path = check_run_dir(Path(path))
     traj = read_tum_trajectory(path / "trajectory.txt")
@@ -129,7 +131,7 @@ def read_run_dir(path: str | Path) -> RunDir:
     return RunDir(path=path, trajectory=traj, calibration=read_calibration(path / "intrinsics.json"),
                   frames=frames, keyframes=keyframes, metrics=_read_json(path / "metrics.json"),
                   config_text=opt_text("config.yaml"), log_lines=opt_text("log.txt").splitlines(),
-                  groundtruth=gt, source=source)
+                  groundtruth=gt, source=source, title=title)
 
 
 def frame_stems(run: RunDir) -> np.ndarray:

@@ -161,3 +161,9 @@ def test_finish_run_writes_the_mask_overview(run_dir):
     if max(masked) > 0:  # the tint: pixels far redder than they are blue
         b, r = pic[..., 0].astype(int), pic[..., 2].astype(int)
         assert ((r - b) > 80).mean() > 0.001
+
+
+def test_the_report_is_titled_by_the_run_not_its_temporary_folder(run_dir):
+    html = write_report(run_dir, title="demo").read_text()
+    assert "<title>rosejax run: demo</title>" in html
+    assert f"rosejax run: {run_dir.resolve().name}</h1>" in write_report(run_dir).read_text()
