@@ -41,6 +41,11 @@ def make_person_segmenter(log=None) -> PersonSegmenter | None:
     to ``log``) when the model can't be had or read: the masker then uses colour segments only."""
     from rosejax.models import model_path
 
+    if not hasattr(cv2.dnn, "readNetFromTFLite"):  # OpenCV's TFLite importer is newer than 4.8
+        if log is not None:
+            log(f"warning: OpenCV {cv2.__version__} reads no TFLite models; person segments off "
+                f"(pip install -U opencv-python-headless)")
+        return None
     path = model_path("selfie", log=log)
     if path is None:
         return None
