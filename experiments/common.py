@@ -174,3 +174,23 @@ def ate_table(title: str, seqs: list[Sequence], outcomes, paper_per_seq: dict, p
         foot.append("Stand-in columns have no published number (n/a); the paper row's Avg. is the paper's, for "
                     "orientation only.")
     return Table(title, cols, rows, notes, foot, slug)
+
+
+def ate_experiment(argv, name: str, title: str, doc: str, patterns: dict[str, str], standins,
+                   paper_per_seq: dict, paper_avg) -> int:
+    """The whole of an ATE-table experiment (tum, wild): find or stand in the sequences, run
+    them, write the table beside the paper's numbers. -> the exit code (2: one-line error)."""
+    from experiments.tables import write_tables
+
+    args = parser(name, doc).parse_args(argv)
+    try:
+        seqs, notes = resolve_sequences(args, patterns, standins)
+        outcomes = execute(args, specs_for(args, seqs))
+        table = ate_table(title, seqs, outcomes, paper_per_seq, paper_avg, notes, args.seeds)
+        paths = write_tables(out_dir(args, name), name, [table], preamble(name, title))
+    except ExperimentError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(table.markdown())
+    print("wrote " + ", ".join(map(str, paths)))
+    return 0

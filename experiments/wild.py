@@ -14,8 +14,6 @@ import sys
 
 from experiments import common, paper
 from experiments.datasets import Sequence, synthetic_standin
-from experiments.runner import ExperimentError
-from experiments.tables import write_tables
 
 NAME = "wild"
 TITLE = "Wild-SLAM MoCap: ATE RMSE [cm]"
@@ -31,18 +29,7 @@ def standins(args) -> list[Sequence]:
 
 
 def main(argv=None) -> int:
-    args = common.parser(NAME, __doc__).parse_args(argv)
-    try:
-        seqs, notes = common.resolve_sequences(args, SEQUENCES, standins)
-        outcomes = common.execute(args, common.specs_for(args, seqs))
-        table = common.ate_table(TITLE, seqs, outcomes, paper.WILD_ATE_CM, paper.WILD_ATE_AVG_CM, notes, args.seeds)
-        paths = write_tables(common.out_dir(args, NAME), NAME, [table], common.preamble(NAME, TITLE))
-    except ExperimentError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(table.markdown())
-    print("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.ate_experiment(argv, NAME, TITLE, __doc__, SEQUENCES, standins, paper.WILD_ATE_CM, paper.WILD_ATE_AVG_CM)
 
 
 if __name__ == "__main__":
