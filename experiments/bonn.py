@@ -9,7 +9,8 @@ The GT cloud: ``--gt-cloud FILE``, else per sequence the first of ``static_cloud
 ``*gt*.ply`` directly in ROOT. It must be in the frame of the sequence's (corrected) GT
 trajectory; this frame convention could not be checked against the real Bonn files offline.
 Reconstruction = the run's mesh.ply (sampled, NICE-SLAM's protocol) or, without a mesh, the
-Gaussian centres; it is mapped onto GT by the trajectory's Sim(3), the GT cloud is culled to
+Gaussian centres; it is mapped onto GT by the Sim(3) of the camera poses (positions and
+orientations, :func:`rosejax.eval.recon.map_alignment`), the GT cloud is culled to
 what the GT cameras see (:func:`experiments.evaluate.recon`).
 Without ROOT: the synthetic presets walker and crowd and teddy_walker_dev, each with its
 static_cloud.ply.
@@ -84,7 +85,8 @@ def recon_table(seqs, outcomes, notes) -> Table:
         rows.append(row)
     rows.append(["rosejax (ours, mean)"] + [average(per_metric[c[1]]) for c in RECON])
     foot = ["NICE-SLAM's protocol (rosejax.eval.recon): accuracy = mean distance map -> GT, completion = mean "
-            "GT -> map, ratio = % of GT points within 5 cm; the map after the trajectory's Sim(3) alignment."]
+            "GT -> map, ratio = % of GT points within 5 cm; the map after the Sim(3) that aligns its camera poses "
+            "(positions and orientations) onto GT's."]
     return Table("Bonn RGB-D Dynamic: reconstruction", cols, rows, notes, foot, "recon")
 
 

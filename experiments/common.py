@@ -8,9 +8,10 @@ Every script::
 
 ROOT: a dataset root; without it the offline stand-ins are used and the tables say so.
 ``--quick``: small settings for checking the machinery, not for numbers (QUICK_OVERRIDES, the
-stand-ins cut to 12 frames; the table says so). ``--sequence NAME=PATH`` replaces the search:
-exactly these folders are the table's sequences. Outputs: OUT/<name>.md and .csv (default OUT:
-runs/experiments/<name>), the runs in CACHE (default runs/experiments/cache).
+stand-ins cut to 12 frames, of a longer sequence one in 2 of its first 24; the table says so).
+``--sequence NAME=PATH`` replaces the search: exactly these folders are the table's sequences.
+Outputs: OUT/<name>.md and .csv (default OUT: runs/experiments/<name>), the runs in CACHE
+(default runs/experiments/cache).
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ QUICK_OVERRIDES = ("data.size=[96,72]", "mapping.iters=5", "mapping.init_iters=2
                    "mesh.enabled=false", "features.enabled=false", "masks.person_segments=false",
                    "masks.segments=none")
 QUICK_FRAMES = 12
+#: --quick takes every QUICK_SPREAD-th of a longer sequence's first QUICK_SPREAD x QUICK_FRAMES
+#: frames: 12 consecutive frames of a real 30 Hz clip are 0.4 s, too little motion to start a map
+#: on tum_fr3_teddy (its camera rests over the first frames)
+QUICK_SPREAD = 2
 QUICK_SIZE = (96, 72)
 DEFAULT_OUT = Path("runs") / "experiments"
 
@@ -104,9 +109,12 @@ def resolve_sequences(args, patterns: dict[str, str], standins) -> tuple[list[Se
                  "The paper's numbers are for its real sequences and are not comparable cell by cell."]
     n = max_frames(args)
     if n:
-        seqs = [Sequence(s.name, str(cut_sequence(s.path, n, cache)) if s.path and Path(s.path).exists() else s.path,
-                         s.standin, s.gt_cloud) for s in seqs]
-        notes.append(f"Only the first {n} frames of each sequence were run (--max-frames / --quick).")
+        spread = 1 if args.max_frames else QUICK_SPREAD
+        seqs = [Sequence(s.name, str(cut_sequence(s.path, n, cache, spread)) if s.path and Path(s.path).exists()
+                         else s.path, s.standin, s.gt_cloud) for s in seqs]
+        notes.append(f"Only the first {n} frames of each sequence were run (--max-frames)." if spread == 1 else
+                     f"Only {n} frames of each sequence were run (--quick: of a longer sequence one frame in {spread} "
+                     f"of its first {spread * n}).")
     if args.quick:
         notes.append("--quick: tiny settings (" + " ".join(QUICK_OVERRIDES) + "); these numbers check the machinery "
                      "and say nothing about accuracy.")

@@ -9,9 +9,10 @@ Stand-ins (no dataset root): the synthetic presets of :mod:`rosejax.data.synthet
 once into ``CACHE/standins/``, and the real folders of ``../shared/data`` (``tum_fr3_teddy``,
 ``teddy_walker_dev``; ``ROSEJAX_SHARED_DATA`` overrides where that is).
 
-:func:`cut_sequence` makes a TUM-layout view of the first N frames of a folder (list files cut,
-image folders linked) so that quick checks run on any dataset; it keeps the folder's name, so
-that format detection (Bonn, Wild-SLAM) and published calibrations still apply.
+:func:`cut_sequence` makes a TUM-layout view of the first N frames (or every k-th of the first
+k N) of a folder (list files cut, image folders linked) so that quick checks run on any dataset;
+it keeps the folder's name, so that format detection (Bonn, Wild-SLAM) and published
+calibrations still apply.
 """
 
 from __future__ import annotations
@@ -109,28 +110,33 @@ def _data_lines(path: Path) -> tuple[list[str], list[tuple[float, str]]]:
     return header, rows
 
 
-def cut_sequence(src: str | os.PathLike, frames: int, cache_root: str | os.PathLike) -> Path:
-    """A TUM-layout view of the first ``frames`` frames of ``src`` under CACHE/cut/ (made once;
-    its files are not rewritten later, so that its cache fingerprint stays put)."""
+def cut_sequence(src: str | os.PathLike, frames: int, cache_root: str | os.PathLike, spread: int = 1) -> Path:
+    """A TUM-layout view of ``frames`` frames of ``src`` under CACHE/cut/ (made once; its files
+    are not rewritten later, so that its cache fingerprint stays put): the first ``frames``, or
+    with ``spread`` k > 1 every k-th of the first k * frames (k lowered to what ``src`` holds, so
+    that a sequence of ``frames`` frames is kept whole)."""
     src = Path(src).resolve()
     if frames <= 0 or not (src / "rgb.txt").is_file():
         return src
-    tag = hashlib.sha256(f"{src}:{frames}".encode()).hexdigest()[:10]
-    out = Path(cache_root).resolve() / "cut" / f"{tag}_{frames}f" / src.name
+    header, rows = _data_lines(src / "rgb.txt")
+    k = max(1, min(int(spread), len(rows) // frames))
+    rows = rows[:frames * k:k]
+    if not rows:
+        return src
+    key, label = (f"{src}:{frames}", f"{frames}f") if k == 1 else (f"{src}:{frames}:{k}", f"{frames}f_every{k}")
+    out = Path(cache_root).resolve() / "cut" / f"{hashlib.sha256(key.encode()).hexdigest()[:10]}_{label}" / src.name
     if (out / "rgb.txt").is_file():
         return out
     tmp = out.with_name(out.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
-    header, rows = _data_lines(src / "rgb.txt")
-    rows = rows[:frames]
-    if not rows:
-        return src
     t0, t1 = rows[0][0], rows[-1][0]
+    kept = {t for t, _ in rows}
     margin = 0.1  # s: keep the depth images and GT poses just around the span
     for name in ("depth.txt", "groundtruth.txt", "associations.txt"):
         if (src / name).is_file():
             h, r = _data_lines(src / name)
-            keep = [line for t, line in r if t0 - margin <= t <= t1 + margin]
+            keep = [line for t, line in r if t0 - margin <= t <= t1 + margin
+                    and (name != "associations.txt" or k == 1 or t in kept)]  # rows of the kept rgb frames
             (tmp / name).write_text("\n".join(h + keep) + "\n")
     for entry in src.iterdir():
         if entry.name in ("rgb.txt", "depth.txt", "groundtruth.txt", "associations.txt"):

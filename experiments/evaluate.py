@@ -12,6 +12,10 @@ import platform
 from pathlib import Path
 
 
+#: metrics.json ``mode`` of runs whose map has the sensor's (metric) scale (rosejax.pipeline.context.MODES)
+METRIC_MODE = "RGB-D"
+
+
 def _reconstruction_file(run_dir: Path) -> Path:
     """mesh.ply (the TSDF mesh, NICE-SLAM's protocol samples it) when the run wrote one, else
     the Gaussian centres of gaussians.ply as a point cloud."""
@@ -34,9 +38,13 @@ def recon(spec, run_dir: Path) -> dict:
 def recon_metrics(spec, run_dir: Path) -> dict:
     """Accuracy / completion (cm) / completion ratio (%) of the run's map against the GT cloud
     ``spec.eval_options["gt_cloud"]`` (NICE-SLAM's protocol, :mod:`rosejax.eval.recon`): the map
-    mapped by the Sim(3) that aligns the estimated trajectory onto GT; the GT cloud culled to
-    what the GT cameras see (the sequence's calibration, else the run's estimated intrinsics)."""
-    from rosejax.eval import compute_ate, evaluate_reconstruction
+    (in the frame of the run's trajectory.txt) mapped by the Sim(3) that aligns the estimated
+    camera poses onto GT's (:func:`rosejax.eval.recon.map_alignment`); the GT cloud culled to
+    what the GT cameras see (the sequence's calibration, else the run's estimated intrinsics).
+    An RGB-D run (metrics.json ``mode``) is metric: aligned with scale 1."""
+    import json
+
+    from rosejax.eval.recon import evaluate_reconstruction
     from rosejax.io import open_sequence, read_calibration, read_tum_trajectory
 
     opts = spec.eval_options
@@ -48,15 +56,16 @@ def recon_metrics(spec, run_dir: Path) -> dict:
     if gt is None:
         raise ValueError(f"reconstruction: {spec.sequence} has no ground-truth trajectory")
     est = read_tum_trajectory(run_dir / "trajectory.txt")
-    ate = compute_ate(gt, est, align="sim3")
     calib = seq.calibration or read_calibration(run_dir / "intrinsics.json")
+    metrics_file = run_dir / "metrics.json"
+    metric = metrics_file.is_file() and json.loads(metrics_file.read_text()).get("mode") == METRIC_MODE
     rec_file = _reconstruction_file(run_dir)
     res = evaluate_reconstruction(gt_cloud, rec_file, samples=int(opts.get("samples", 200_000)),
                                   threshold=float(opts.get("threshold", 0.05)), cull_trajectory=gt,
-                                  intrinsics=calib, align_sim3=(ate.rotation, ate.translation, ate.scale))
+                                  intrinsics=calib, align_poses=(gt, est), align_scale=not metric)
     return {"recon_accuracy_cm": res.accuracy_cm, "recon_completion_cm": res.completion_cm,
             "recon_completion_ratio_pct": res.completion_ratio_pct, "recon_source": rec_file.name,
-            "recon_gt_points": res.n_gt, "recon_points": res.n_rec}
+            "recon_gt_points": res.n_gt, "recon_points": res.n_rec, "recon_sim3_scale": res.sim3[2]}
 
 
 def device(spec, run_dir: Path) -> dict:

@@ -46,7 +46,7 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
   max_age: 60             # ... and are at most this many frames old
   rigid: true             # also the rigid-flow residual against the map's depth (motion along epipolar lines)
   rigid_px: 2.0           # residual threshold: max(rigid_px, rigid_factor x median residual)
-  rigid_factor: 3.0       # (online; the offline rounds: masks_rounds.rigid_factor)
+  rigid_factor: 3.0       # (online and in the offline rounds)
   photo_th: 0.3           # ... and its colour disagrees with the rigid warp by this many grey std
   map_photo: false        # ... or with the static map's render (online: off; the rounds: masks_rounds.map_photo)
   map_scale: 0.5          # the map is rendered for these tests at this fraction of the working size
@@ -86,8 +86,6 @@ masks:                    # spatial-temporal motion masks (paper Eq. 4-7), rosej
                           # refine.remask_veto_from)
   max_backfill: 120       # ... at most this many frames back
 masks_rounds:             # the offline mask rounds' masks: `masks` with these keys replaced
-  rigid_factor: 2.0       # the refined map's static residual is tighter than the online map's (see README, offline
-                          # mask rounds)
   map_photo: true         # the rounds take the refined map for the static scene: colour evidence against its render
                           # too ...
   backfill_map: true      # ... and the backfill stops where it reproduces the frame (teddy_walker_dev round-3 replay:

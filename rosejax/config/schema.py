@@ -120,7 +120,7 @@ MASKS_DOC: dict[str, str] = {
     "max_age": "... and are at most this many frames old",
     "rigid": "also the rigid-flow residual against the map's depth (motion along epipolar lines)",
     "rigid_px": "residual threshold: max(rigid_px, rigid_factor x median residual)",
-    "rigid_factor": "(online; the offline rounds: masks_rounds.rigid_factor)",
+    "rigid_factor": "(online and in the offline rounds)",
     "photo_th": "... and its colour disagrees with the rigid warp by this many grey std",
     "map_photo": "... or with the static map's render (online: off; the rounds: masks_rounds.map_photo)",
     "map_scale": "the map is rendered for these tests at this fraction of the working size",
@@ -164,8 +164,6 @@ MASKS_DOC: dict[str, str] = {
 class MasksRoundsSettings:
     """the offline mask rounds' masks: `masks` with these keys replaced"""
 
-    rigid_factor: float = _f(2.0, "the refined map's static residual is tighter than the online map's (see "
-                                  "README, offline mask rounds)")
     map_photo: bool = _f(True, "the rounds take the refined map for the static scene: colour evidence against "
                                "its render too ...")
     backfill_map: bool = _f(True, "... and the backfill stops where it reproduces the frame (teddy_walker_dev "

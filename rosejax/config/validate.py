@@ -45,9 +45,9 @@ def validate_config(cfg: dict) -> None:
          "an integer in 0..16 (0: off)")
     need(isinstance(cfg["refine"]["remask_rounds"], int) and 0 <= cfg["refine"]["remask_rounds"] <= 10,
          "refine.remask_rounds", "an integer in 0..10")
-    rigid = cfg["masks_rounds"]["rigid_factor"]
+    rigid = cfg["masks"]["rigid_factor"]
     need(isinstance(rigid, (int, float)) and math.isfinite(rigid) and 0.0 < rigid <= 100.0,
-         "masks_rounds.rigid_factor", "a factor in (0, 100]")
+         "masks.rigid_factor", "a factor in (0, 100]")
     need(0.0 < cfg["refine"]["reseed_depth_diff"] <= 10.0, "refine.reseed_depth_diff", "a number in (0, 10]")
     need(isinstance(cfg["refine"]["reseed_carve"], (int, float)) and math.isfinite(cfg["refine"]["reseed_carve"])
          and 0.0 <= cfg["refine"]["reseed_carve"] < 1.0, "refine.reseed_carve", "a fraction in [0, 1)")

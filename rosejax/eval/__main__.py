@@ -4,8 +4,9 @@
       ATE RMSE in metres (evo 1.38.1 semantics: --align sim3 == ``evo_ape tum GT EST -as``,
       se3 == ``-a``, none == no flag; --max-diff default 0.01 s, or 0.02 s with --assoc tum).
   recon GT REC [--samples N] [--seed K] [--threshold M] [--cull-trajectory TRAJ --intrinsics F]
-        [--align-trajectory EST GTTRAJ] [--max-diff S] [--json]
-      NICE-SLAM accuracy / completion (cm) and completion ratio (%).
+        [--align-trajectory EST GTTRAJ [--metric]] [--max-diff S] [--json]
+      NICE-SLAM accuracy / completion (cm) and completion ratio (%); --align-trajectory maps
+      REC by the Sim(3) of the camera poses (positions and orientations; --metric: scale 1).
   plot GT EST --out FILE.png [--align ...] [--max-diff S] [--assoc ...] [--plane xy|xz|yz]
       top-down and per-axis PNG of GT and the aligned estimate.
   masks GT_DIR PRED_DIR [--json]
@@ -63,7 +64,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="TUM camera-to-world trajectory whose cameras cull the GT")
     p.add_argument("--intrinsics", metavar="FILE", help="calibration.txt or intrinsics.json")
     p.add_argument("--align-trajectory", nargs=2, metavar=("EST", "GT"),
-                   help="map the reconstruction by the Sim(3) aligning EST onto GT (monocular)")
+                   help="map the reconstruction by the Sim(3) aligning the camera poses of EST "
+                        "onto GT's (monocular; rosejax.eval.recon.map_alignment)")
+    p.add_argument("--metric", action="store_true",
+                   help="--align-trajectory with scale 1 (a metric estimate: RGB-D)")
     p.add_argument("--max-diff", type=float, default=None,
                    help="association limit for --align-trajectory (default 0.01 s)")
     p.add_argument("--json", action="store_true")
@@ -123,19 +127,15 @@ def _cmd_recon(a) -> None:
         raise InputError("--cull-trajectory and --intrinsics go together (expected both or neither)")
     cull = _read_traj(a.cull_trajectory) if a.cull_trajectory else None
     intr = read_calibration(a.intrinsics) if a.intrinsics else None
-    sim3 = None
+    poses = None
     if a.align_trajectory:
         est, gt = (_read_traj(p) for p in a.align_trajectory)
-        r, t, s, _, _ = align_trajectory(gt, est, align="sim3", max_diff=a.max_diff)
-        sim3 = (r, t, s)
+        poses = (gt, est)
     res = evaluate_reconstruction(a.gt, a.rec, samples=a.samples, seed=a.seed,
                                   threshold=a.threshold, cull_trajectory=cull, intrinsics=intr,
-                                  align_sim3=sim3)
+                                  align_poses=poses, align_scale=not a.metric, max_diff=a.max_diff)
     if a.json:
-        out = res.to_dict()
-        if sim3 is not None:
-            out["sim3_scale"] = sim3[2]
-        print(json.dumps(out))
+        print(json.dumps(res.to_dict()))
         return
     print(f"accuracy {res.accuracy_cm:.4f} cm, completion {res.completion_cm:.4f} cm, "
           f"completion ratio {res.completion_ratio_pct:.2f} % (< {res.threshold_m:g} m; "

@@ -20,26 +20,11 @@ import numpy as np
 
 from rosejax.errors import InputError, cli_main
 from rosejax.io.atomic import atomic_directory
+from rosejax.io.frames import FRAMES_FILE, KEYFRAMES_FILE, read_frame_rows, read_run_frames
 
 DEPTH_PNG_SCALE = 5000.0
 #: rendered depth is written where the rendered alpha exceeds this
 MIN_ALPHA = 0.5
-
-
-def read_frame_list(path: Path) -> list[tuple[int, float, str]]:
-    """frames.txt / keyframes.txt rows: (frame index, timestamp, stem)."""
-    if not path.is_file():
-        raise InputError(f"{path}: missing (expected the output folder of python -m rosejax.run)")
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            rows.append((int(parts[0]), float(parts[1]), parts[2]))
-        except (ValueError, IndexError):
-            raise InputError(f"{path}:{n}: expected 'frame_index timestamp stem ...', got {line!r}") from None
-    return rows
 
 
 def _parse_size(text: str | None):
@@ -75,10 +60,9 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
         calib = calib.scaled(*size)
     camera = calib.to_camera()
     traj = read_tum_trajectory(run_dir / "trajectory.txt")
-    rows = read_frame_list(run_dir / ("frames.txt" if frames == "all" else "keyframes.txt"))
-    all_rows = read_frame_list(run_dir / "frames.txt")
-    if len(all_rows) != len(traj):
-        raise InputError(f"{run_dir / 'frames.txt'} lists {len(all_rows)} frames but trajectory.txt has {len(traj)} poses")
+    all_rows = read_run_frames(run_dir, len(traj))
+    rows_file = run_dir / (FRAMES_FILE if frames == "all" else KEYFRAMES_FILE)
+    rows = all_rows if frames == "all" else read_frame_rows(rows_file)
     w2c = np.linalg.inv(traj.c2w)
     pool = GaussianPool(g, jnp.ones(g.count, bool), jnp.zeros(g.count, jnp.int32))
     out = Path(out)
@@ -86,9 +70,10 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
         (tmp / "depth").mkdir()
         cap = None
         fn = None
-        for idx, _, stem in rows:
+        for row in rows:
+            idx, stem = row.index, row.stem
             if not 0 <= idx < len(traj):
-                raise InputError(f"frame index {idx} is outside the trajectory's {len(traj)} poses")
+                raise InputError(f"{rows_file}: frame index {idx} is outside the trajectory's {len(traj)} poses")
             T = jnp.asarray(w2c[idx], jnp.float32)
             gv = pool.renderable(T, camera)
             need = int(required_capacity(gv, T, camera))

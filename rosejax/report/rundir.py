@@ -18,6 +18,7 @@ import numpy as np
 from rosejax.errors import InputError
 from rosejax.io import Trajectory, read_calibration, read_tum_trajectory
 from rosejax.io.calibration import Calibration
+from rosejax.io.frames import HINT, KEYFRAMES_FILE, FrameRow, read_frame_rows, read_run_frames
 
 REQUIRED = ("trajectory.txt", "intrinsics.json", "frames.txt", "metrics.json")
 #: ground truth at the frames' timestamps, written by the run when the sequence has one
@@ -25,15 +26,6 @@ GT_FILE = "groundtruth.txt"
 PREVIEW_DIR = "preview"
 #: what the run knew about its input that the outputs do not say (sequence path, format)
 SOURCE_FILE = "source.json"
-HINT = "expected the output folder of python -m rosejax.run"
-
-
-@dataclass(frozen=True)
-class FrameRow:
-    index: int
-    timestamp: float
-    stem: str
-    tracked: bool = True
 
 
 @dataclass(frozen=True)
@@ -82,21 +74,6 @@ class RunDir:
         return [ln for ln in self.log_lines if "warning" in ln.lower()]
 
 
-def read_frame_rows(path: Path, with_tracked: bool) -> list[FrameRow]:
-    """frames.txt (``frame_index timestamp stem tracked``) / keyframes.txt (no ``tracked``)."""
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            tracked = bool(int(parts[3])) if with_tracked and len(parts) > 3 else True
-            rows.append(FrameRow(int(parts[0]), float(parts[1]), parts[2], tracked))
-        except (ValueError, IndexError):
-            raise InputError(f"{path}:{n}: expected 'frame_index timestamp stem ...', got {line[:60]!r}") from None
-    return rows
-
-
 def _read_json(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
@@ -119,12 +96,9 @@ def read_run_dir(path: str | Path, title: str = "") -> RunDir:
     """Read a run folder; missing or malformed required files raise a one-line InputError."""
     path = check_run_dir(Path(path))
     traj = read_tum_trajectory(path / "trajectory.txt")
-    frames = read_frame_rows(path / "frames.txt", with_tracked=True)
-    if len(frames) != len(traj):
-        raise InputError(f"{path / 'frames.txt'}: lists {len(frames)} frames but trajectory.txt has "
-                         f"{len(traj)} poses; rerun python -m rosejax.run")
-    kf_path = path / "keyframes.txt"
-    keyframes = read_frame_rows(kf_path, with_tracked=False) if kf_path.is_file() else []
+    frames = read_run_frames(path, len(traj))
+    kf_path = path / KEYFRAMES_FILE
+    keyframes = read_frame_rows(kf_path) if kf_path.is_file() else []
     opt_text = lambda name: (path / name).read_text() if (path / name).is_file() else ""  # noqa: E731
     gt = read_tum_trajectory(path / GT_FILE) if (path / GT_FILE).is_file() else None
     source = _read_json(path / SOURCE_FILE) if (path / SOURCE_FILE).is_file() else {}

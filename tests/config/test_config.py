@@ -121,17 +121,18 @@ def test_core_defaults_are_the_config_defaults():
 
 
 def test_rounds_preset_is_the_old_replace():
-    """mask_config(cfg, "rounds") equals the driver's former dataclasses.replace() of the online
-    masks with refine.remask_rigid_factor (2.0) and refine.remask_trust_map (true)."""
+    """mask_config(cfg, "rounds") equals the online masks with the map-trusting keys on (the
+    rounds share the online rigid_factor: 3x was better on both the clean teddy and
+    teddy_walker_dev against the refined map, docs/results.md 2026-12-24 evening)."""
     d = defaults()
     online = mask_config(d)
     trust_map = True
-    old = dataclasses.replace(online, rigid_factor=2.0, map_photo=trust_map, backfill_map=trust_map,
+    old = dataclasses.replace(online, map_photo=trust_map, backfill_map=trust_map,
                               backfill_extent=trust_map, rest=trust_map)
     assert mask_config(d, "rounds") == old and mask_config(d, "online") == online == Settings().masks
     assert not online.map_photo and online.rigid_factor == 3.0
     # the rounds start from the online masks: a change there reaches both
-    cfg = load_config(None, ["masks.window=2", "masks_rounds.rigid_factor=4", "masks_rounds.rest=false"])
+    cfg = load_config(None, ["masks.window=2", "masks.rigid_factor=4", "masks_rounds.rest=false"])
     rounds = mask_config(cfg, "rounds")
     assert rounds.window == mask_config(cfg).window == 2 and rounds.rigid_factor == 4.0 and not rounds.rest
     with pytest.raises(InputError, match="preset"):
@@ -159,8 +160,8 @@ def test_rounds_keys_are_mask_keys():
                                            ("refine.remask_veto_from=-1", "refine.remask_veto_from"),
                                            ("refine.final_w_depth=nan", "refine.final_w_depth"),
                                            ("refine.views=some", "refine.views"),
-                                           ("masks_rounds.rigid_factor=0", "masks_rounds.rigid_factor"),
-                                           ("masks_rounds.rigid_factor=1000", "masks_rounds.rigid_factor"),
+                                           ("masks.rigid_factor=0", "masks.rigid_factor"),
+                                           ("masks.rigid_factor=1000", "masks.rigid_factor"),
                                            ("features.provider=sam9", "features.provider"),
                                            ("ba.span=0", "ba.span")])
 def test_absurd_values_are_named(override, key):

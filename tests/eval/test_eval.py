@@ -311,6 +311,97 @@ def test_evaluate_reconstruction_with_monocular_alignment(tmp_path, capsys):
     assert "--intrinsics" in err
 
 
+def _room(spacing=0.05):
+    """(N, 3) points on three walls and a floor around a camera near the origin looking along +z."""
+    a = np.arange(-1.5, 1.5 + 1e-9, spacing)
+    u, v = (m.ravel() for m in np.meshgrid(a, a))
+    return np.concatenate([np.c_[u, v, np.full(u.size, 3.0)],  # back wall
+                           np.c_[np.full(u.size, -1.5), v, u + 1.5],  # left wall
+                           np.c_[np.full(u.size, 1.5), v, u + 1.5],  # right wall
+                           np.c_[u, np.full(u.size, 1.2), v + 1.5]])  # floor (y down)
+
+
+def _slide(n=12, noise_m=0.0, noise_deg=0.0, seed=0):
+    """(n, 4, 4) c2w: a camera sliding 15 cm sideways along x (a near-linear path, as a 12-frame
+    clip), looking along +z with a slight pan, plus optional position / orientation noise."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    yaw = np.radians(np.linspace(0, 4, n))
+    rot = Rotation.from_euler("y", yaw[:, None]) * Rotation.from_rotvec(
+        np.radians(noise_deg) * rng.normal(size=(n, 3)) / np.sqrt(3))
+    c2w[:, :3, :3] = rot.as_matrix()
+    bob = 0.004 * np.sin(np.arange(n))  # a hand-held camera's few mm up and down
+    c2w[:, :3, 3] = np.c_[np.linspace(0, 0.15, n), bob, np.zeros(n)] + noise_m * rng.normal(size=(n, 3))
+    return c2w
+
+
+def _sim3_inverse(c2w, pts, r, t, s):
+    """The estimate's frame for GT (c2w, pts) under p_gt = s R p_est + t."""
+    est = np.tile(np.eye(4), (len(c2w), 1, 1))
+    est[:, :3, :3] = r.T @ c2w[:, :3, :3]
+    est[:, :3, 3] = (c2w[:, :3, 3] - t) @ r / s
+    return est, (pts - t) @ r / s
+
+
+def test_map_alignment_fixes_the_rotation_a_near_linear_path_leaves_open():
+    """The Bonn stand-in bug: a map that is a known Sim(3) of the GT cloud, its cameras the same
+    Sim(3) of a 15 cm sideways slide with 3 mm / 0.3 deg of tracking noise. The ATE's alignment
+    (positions only) turns the map about the path; the poses' alignment puts it back."""
+    from scipy.spatial.transform import Rotation
+
+    from rosejax.eval.recon import map_alignment, scene_depth
+
+    ts = np.arange(12) / 30.0
+    gt_c2w, room = _slide(), _room()
+    r = Rotation.from_euler("zyx", [40, -25, 70], degrees=True).as_matrix()
+    t, s = np.array([0.4, -1.3, 1.4]), 2.5
+    gt = Trajectory(ts, gt_c2w)
+    est_c2w, est_pts = _sim3_inverse(gt_c2w, room, r, t, s)
+    # exact poses: the transform comes back exactly, with or without noise-free scale
+    r2, t2, s2 = map_alignment(gt, Trajectory(ts, est_c2w), scene_depth(room, gt))
+    assert np.allclose(r2, r, atol=1e-9) and np.allclose(t2, t, atol=1e-9) and s2 == pytest.approx(s)
+    assert map_alignment(gt, Trajectory(ts, est_c2w), 3.0, with_scale=False)[2] == 1.0
+    # noisy tracking (ATE a few mm)
+    noisy_c2w, _ = _sim3_inverse(_slide(noise_m=0.003, noise_deg=0.3, seed=2), room, r, t, s)
+    est = Trajectory(ts, noisy_c2w)
+    ate = compute_ate(gt, est, align="sim3")
+    assert ate.rmse_m < 0.006
+
+    def turned_deg(rot):
+        return np.degrees(Rotation.from_matrix(rot @ r.T).magnitude())
+
+    positions_only = recon_metrics(room, ate.scale * est_pts @ ate.rotation.T + ate.translation)
+    assert turned_deg(ate.rotation) > 20.0 and positions_only.accuracy_cm > 20.0  # the Bonn table's bug
+    r3, t3, s3 = map_alignment(gt, est, scene_depth(room, gt))
+    poses = recon_metrics(room, s3 * est_pts @ r3.T + t3)
+    assert turned_deg(r3) < 0.5 and s3 == ate.scale
+    assert poses.accuracy_cm < 5.0 and poses.completion_ratio_pct > 95.0
+
+
+def test_recon_cli_aligns_by_the_poses_and_metric_runs_keep_scale_1(tmp_path, capsys):
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from rosejax.eval.__main__ import main
+
+    ts, room = np.arange(12) / 30.0, _room(0.1)
+    r, t = Rotation.from_euler("xyz", [10, 100, -30], degrees=True).as_matrix(), np.array([1.0, 2.0, 0.5])
+    write_tum_trajectory(tmp_path / "gt.txt", Trajectory(ts, _slide()))
+    trimesh.PointCloud(room).export(tmp_path / "gt.ply")
+    for name, s in (("mono", 1.7), ("metric", 1.0)):
+        est_c2w, est_pts = _sim3_inverse(_slide(noise_m=0.002, noise_deg=0.2, seed=2), room, r, t, s)
+        write_tum_trajectory(tmp_path / f"{name}.txt", Trajectory(ts, est_c2w))
+        trimesh.PointCloud(est_pts).export(tmp_path / f"{name}.ply")
+        argv = ["recon", str(tmp_path / "gt.ply"), str(tmp_path / f"{name}.ply"), "--samples", "0",
+                "--align-trajectory", str(tmp_path / f"{name}.txt"), str(tmp_path / "gt.txt"), "--json"]
+        assert main(argv + (["--metric"] if name == "metric" else [])) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["accuracy_cm"] < 5.0 and out["completion_ratio_pct"] > 95.0, (name, out)
+        assert out["sim3_scale"] == (1.0 if name == "metric" else pytest.approx(s, rel=0.05))
+
+
 # --- masks -----------------------------------------------------------------------------------
 
 

@@ -9,6 +9,7 @@ import csv
 import json
 import sys
 
+import numpy as np
 import pytest
 
 from experiments import ablation, common, paper
@@ -116,6 +117,81 @@ def test_ray_missing_is_one_line(monkeypatch, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+# --- the Bonn reconstruction -------------------------------------------------------------------
+
+
+def _sim3_run_folder(seq_dir, run_dir, r, t, s, mode="monocular", noise_m=0.0, noise_deg=0.0, seed=0):
+    """A run folder as rosejax.run leaves it (trajectory.txt, gaussians.ply, intrinsics.json,
+    metrics.json) whose trajectory and map are the sequence's GT poses (plus tracking noise) and
+    GT cloud in the estimate's frame p_est = R^T (p_gt - t) / s."""
+    import equinox as eqx
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from rosejax.eval import load_points
+    from rosejax.io import open_sequence, write_tum_trajectory
+    from rosejax.io.calibration import write_calibration_json
+    from rosejax.io.ply import write_gaussians_ply
+    from rosejax.io.trajectory import Trajectory
+    from tests.helpers import random_gaussians
+
+    seq = open_sequence(seq_dir)
+    gt = seq.gt_trajectory()
+    rng = np.random.default_rng(seed)
+    c2w = gt.c2w.copy()
+    c2w[:, :3, 3] += noise_m * rng.normal(size=(len(gt), 3))
+    c2w[:, :3, :3] = (Rotation.from_rotvec(np.radians(noise_deg) * rng.normal(size=(len(gt), 3)) / np.sqrt(3))
+                      * Rotation.from_matrix(c2w[:, :3, :3])).as_matrix()
+    est = c2w.copy()
+    est[:, :3, :3] = r.T @ c2w[:, :3, :3]
+    est[:, :3, 3] = (c2w[:, :3, 3] - t) @ r / s
+    run_dir.mkdir(parents=True)
+    write_tum_trajectory(run_dir / "trajectory.txt", Trajectory(gt.timestamps, est))
+    cloud = (load_points(seq_dir / "static_cloud.ply") - t) @ r / s
+    g = eqx.tree_at(lambda x: x.means, random_gaussians(len(cloud)), jnp.asarray(cloud, jnp.float32))
+    write_gaussians_ply(run_dir / "gaussians.ply", g)
+    write_calibration_json(run_dir / "intrinsics.json", seq.calibration)
+    (run_dir / "metrics.json").write_text(json.dumps({"mode": mode}))
+    return RunSpec(str(seq_dir), "walker", evaluate=("recon",),
+                   eval_options={"gt_cloud": str(seq_dir / "static_cloud.ply"), "samples": 0})
+
+
+def test_recon_of_a_run_whose_map_is_a_sim3_of_the_gt_cloud(seqs, tmp_path):
+    """The Bonn stand-ins' 481 cm: the synthetic walker's 12-frame path is nearly a line, and the
+    ATE's alignment (positions only) turned the map about it. A run folder whose map and poses are
+    a known Sim(3) of GT (exact, then with a few mm of tracking noise) must score ~0."""
+    from scipy.spatial.transform import Rotation
+
+    from experiments import evaluate
+
+    r = Rotation.from_euler("zyx", [30, -50, 110], degrees=True).as_matrix()
+    t, s = np.array([0.7, -1.1, 1.9]), 0.4
+    res = evaluate.recon_metrics(_sim3_run_folder(seqs / "walker", tmp_path / "exact", r, t, s), tmp_path / "exact")
+    assert res["recon_accuracy_cm"] < 0.05 and res["recon_completion_cm"] < 0.05  # float32 PLY, TUM text
+    assert res["recon_completion_ratio_pct"] == 100.0 and res["recon_sim3_scale"] == pytest.approx(s)
+    spec = _sim3_run_folder(seqs / "walker", tmp_path / "noisy", r, t, s, noise_m=0.002, noise_deg=0.2, seed=3)
+    res = evaluate.recon(spec, tmp_path / "noisy")
+    assert res["recon_accuracy_cm"] < 5.0 and res["recon_completion_ratio_pct"] > 80.0, res
+    # an RGB-D run is metric: aligned with scale 1 (a scale fitted to a 15 cm path is off by tens of %)
+    spec = _sim3_run_folder(seqs / "walker", tmp_path / "rgbd", r, t, 1.0, mode="RGB-D", noise_m=0.002, seed=3)
+    res = evaluate.recon(spec, tmp_path / "rgbd")
+    assert res["recon_sim3_scale"] == 1.0 and res["recon_accuracy_cm"] < 2.0, res
+
+
+@pytest.mark.compiled
+def test_bonn_on_a_tiny_rgbd_walker_gives_a_plausible_reconstruction(seqs, pinned_version, tmp_path):
+    """A real run (12 frames, 96 x 72, --quick, the sensor's depth) through experiments.bonn: its
+    Gaussian centres are within a few cm of the walker's static cloud."""
+    from experiments import bonn
+
+    argv = ["--quick", "--set", "prior.depth=sensor", "--sequence", f"walker={seqs / 'walker'}",
+            "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
+    assert bonn.main(argv) == 0
+    rows = {r[0]: r[1:] for r in _read_csv(tmp_path / "out" / "bonn_recon.csv")}
+    acc, comp, ratio = (float(x) for x in rows["rosejax: walker"])
+    assert acc < 6.0 and comp < 8.0 and ratio > 50.0, (acc, comp, ratio)
+
+
 # --- keys, sequences, tables (no runs) ---------------------------------------------------------
 
 
@@ -151,6 +227,12 @@ def test_find_and_cut_sequences(seqs, tmp_path):
 
     seq = open_sequence(cut)
     assert len(seq) == 5 and seq.has_gt and seq.n_gt == 5 and seq.has_depth
+    # --quick's spread: one frame in 2 of the first 10; a sequence of exactly N frames is kept whole
+    every2 = open_sequence(cut_sequence(seqs / "walker", 5, tmp_path / "cache", spread=2))
+    full = open_sequence(seqs / "walker")
+    assert list(every2.stems) == list(full.stems[:10:2]) and every2.has_gt and every2.has_depth
+    assert cut_sequence(seqs / "walker", FRAMES, tmp_path / "cache", spread=2) == \
+        cut_sequence(seqs / "walker", FRAMES, tmp_path / "cache")
 
 
 def _outcome(label, variant="default", ate=None, error="", seed=0, **metrics):
