@@ -349,7 +349,7 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.final_w_depth=-1", "refine.final_w_depth"), ("refine.final_w_depth=nan", "refine.final_w_depth"),
                      ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve"),
                      ("mapping.carve=-0.1", "mapping.carve"), ("mapping.carve=nan", "mapping.carve"),
-                     ("masks_rounds.rigid_factor=0", "masks_rounds.rigid_factor"),
+                     ("masks.rigid_factor=0", "masks.rigid_factor"),
                      ("masks_rounds.map_photo=2", "masks_rounds.map_photo"), ("masks.map_photo=maybe", "masks.map_photo"),
                      ("masks.flow_chain=2", "masks.flow_chain"), ("masks.flow_preset=slow", "masks.flow_preset"),
                      ("refine.remask_veto_from=-1", "refine.remask_veto_from"),
