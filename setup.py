@@ -72,6 +72,8 @@ setup(
         Extension(
             "rosejax.raster._rasterc",
             sources=["rosejax/raster/_native/raster.c"],
+            # the XLA FFI C API header (vendored: no jaxlib needed to build)
+            depends=["rosejax/raster/_native/xla_ffi_c_api.h"],
             optional=True,
         )
     ],

@@ -72,6 +72,7 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
     from rosejax.io.calibration import Calibration, write_calibration_json
     from rosejax.backend.mesh import tsdf_fusion
     from rosejax.io.ply import write_gaussians_ply
+    from rosejax.pipeline.outputs import frame_status, loss_metrics
     import jax
 
     seq = result.sequence
@@ -101,9 +102,11 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
         (tmp / "keyframes.txt").write_text(
             "# frame_index timestamp stem\n"
             + "".join(f"{k} {seq.timestamps[k]:.6f} {seq.stems[k]}\n" for k in result.keyframes))
+        status = frame_status(result)  # tracked / relocalised / lost / unread
         (tmp / "frames.txt").write_text(
-            "# frame_index timestamp stem tracked\n"
-            + "".join(f"{i} {seq.timestamps[i]:.6f} {seq.stems[i]} {int(result.frame_ok[i])}\n" for i in range(n)))
+            "# frame_index timestamp stem tracked status\n"
+            + "".join(f"{i} {seq.timestamps[i]:.6f} {seq.stems[i]} {int(result.frame_ok[i])} {status[i]}\n"
+                      for i in range(n)))
         (tmp / "masks").mkdir()
         for i, stem in enumerate(seq.stems):
             m = result.masks.get(i)
@@ -134,7 +137,7 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
         save_config(cfg, tmp / "config.yaml")
         metrics = dict(mode=result.mode, focal_source=result.focal_source, frames=n,
                        frames_tracked=int(result.frame_ok.sum()), keyframes=len(result.keyframes),
-                       gaussians=int(len(idx)), tracking_failures=len(result.failures),
+                       gaussians=int(len(idx)), tracking_failures=len(result.failures), **loss_metrics(result),
                        fx=float(cam.fx), fy=float(cam.fy), models=result.models,
                        seconds_total=round(result.timings["total"], 2),
                        seconds_per_frame=round(result.timings["total"] / n, 3),
@@ -143,11 +146,14 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
             from rosejax.eval import compute_ate
 
             gt = seq.gt_trajectory()
-            est = Trajectory(seq.timestamps, c2w_all)
-            r = compute_ate(gt, est, align="sim3")
+            ok = np.asarray(result.frame_ok, bool)  # the tracked frames: a lost frame has no pose
+            r = compute_ate(gt, Trajectory(seq.timestamps[ok], c2w_all[ok]), align="sim3")
             metrics["ate_sim3_cm"] = round(float(np.sqrt(np.mean(r.errors_m**2)) * 100), 3)
             metrics["ate_pairs"] = int(len(r.errors_m))
             metrics["ate_scale"] = round(r.scale, 5)
+            if not ok.all():  # also over every frame, an untracked one at the last tracked pose (trajectory.txt)
+                r_all = compute_ate(gt, Trajectory(seq.timestamps, c2w_all), align="sim3")
+                metrics["ate_sim3_cm_all_frames"] = round(float(np.sqrt(np.mean(r_all.errors_m**2)) * 100), 3)
         metrics["feature_provider"] = result.feature_provider
         dyn = [result.masks[i].mean() for i in range(n) if i in result.masks]
         metrics["mask_mean_dynamic"] = round(float(np.mean(dyn)), 4) if dyn else 0.0

@@ -161,6 +161,8 @@ refine:                   # the global refinement and the offline mask rounds (r
                           # to this (3DGS's reset: clears floaters; 0: off)
   prune_opacity: 0.02     # ... and ends removing the Gaussians still below this
   max_views: 400          # at most this many frames held for it (evenly thinned; keyframes always kept)
+  max_view_mib: 512.0     # ... and at most this many MiB of them (24 bytes a pixel: 291 views at 320x240; evenly
+                          # thinned, the keyframes too when they alone are over it; 0: no limit)
   wide_reseed: true       # monocular: before the final fit, each keyframe is triangulated against a wide-baseline
                           # keyframe at the final poses and seeded where the map's depth is off (far background)
   reseed_depth_diff: 0.3  # ... by more than this, relative
@@ -178,6 +180,21 @@ refine:                   # the global refinement and the offline mask rounds (r
 mesh:                     # the TSDF mesh of the outputs
   voxel: 0.02             # TSDF voxel as a fraction of the median keyframe depth
   enabled: true           # a mesh.ply of the keyframes' rendered depth is written
+reloc:                    # tracking loss and relocalisation (rosejax/frontend/reloc.py, docs/design/reloc.md)
+  enabled: true           # detect tracking loss and relocalise (false: a PnP failure is tracked from constant
+                          # velocity and made a keyframe)
+  min_contrast: 2.0       # a frame whose grey standard deviation is below this (0..255) is lost: black or flat
+  min_sharpness: 0.2      # ... or whose sharpness (mean |Laplacian|) is below this fraction of the recent tracked
+                          # frames' median: heavy blur
+  min_zncc: 0.4           # map check of a pose (a frame whose PnP failed, a relocalisation): the frame against the
+                          # map's render there, zero-mean normalised correlation at least this ...
+  min_cover: 0.2          # ... over at least this fraction of the frame the map covers ...
+  candidates: 4           # keyframes tried per lost frame (ranked by a thumbnail + colour-histogram descriptor),
+                          # after the last reference keyframe
+  orb_features: 2000      # ORB features per image of the relocalisation
+  orb_min_inliers: 12     # an ORB + PnP pose hypothesis needs this many RANSAC inliers (then the map decides)
+  min_inliers: 60         # ... and this many PnP inliers of the flow from the render to the frame (at 320 wide;
+                          # scales with the area)
 run:                      # stopping and resuming a run (python -m rosejax.run SEQ --out DIR --resume)
   checkpoint_every: 10    # keyframes between checkpoints of the whole state into DIR's sibling .<name>.checkpoint/
                           # (0: none; a stop by SIGINT / SIGTERM checkpoints anyway)

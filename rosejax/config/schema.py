@@ -270,6 +270,8 @@ class RefineSettings:
                                     "opacity clipped to this (3DGS's reset: clears floaters; 0: off)")
     prune_opacity: float = _f(0.02, "... and ends removing the Gaussians still below this")
     max_views: int = _f(400, "at most this many frames held for it (evenly thinned; keyframes always kept)")
+    max_view_mib: float = _f(512.0, "... and at most this many MiB of them (24 bytes a pixel: 291 views at 320x240; "
+                                    "evenly thinned, the keyframes too when they alone are over it; 0: no limit)")
     wide_reseed: bool = _f(True, "monocular: before the final fit, each keyframe is triangulated against a "
                                  "wide-baseline keyframe at the final poses and seeded where the map's depth is off "
                                  "(far background)")
@@ -293,6 +295,26 @@ class MeshSettings:
 
     voxel: float = _f(0.02, "TSDF voxel as a fraction of the median keyframe depth")
     enabled: bool = _f(True, "a mesh.ply of the keyframes' rendered depth is written")
+
+
+@dataclass(frozen=True)
+class RelocSettings:
+    """tracking loss and relocalisation (rosejax/frontend/reloc.py, docs/design/reloc.md)"""
+
+    enabled: bool = _f(True, "detect tracking loss and relocalise (false: a PnP failure is tracked from constant "
+                             "velocity and made a keyframe)")
+    min_contrast: float = _f(2.0, "a frame whose grey standard deviation is below this (0..255) is lost: black or flat")
+    min_sharpness: float = _f(0.2, "... or whose sharpness (mean |Laplacian|) is below this fraction of the recent "
+                                   "tracked frames' median: heavy blur")
+    min_zncc: float = _f(0.4, "map check of a pose (a frame whose PnP failed, a relocalisation): the frame against "
+                              "the map's render there, zero-mean normalised correlation at least this ...")
+    min_cover: float = _f(0.2, "... over at least this fraction of the frame the map covers ...")
+    candidates: int = _f(4, "keyframes tried per lost frame (ranked by a thumbnail + colour-histogram descriptor), "
+                            "after the last reference keyframe")
+    orb_features: int = _f(2000, "ORB features per image of the relocalisation")
+    orb_min_inliers: int = _f(12, "an ORB + PnP pose hypothesis needs this many RANSAC inliers (then the map decides)")
+    min_inliers: int = _f(60, "... and this many PnP inliers of the flow from the render to the frame (at 320 wide; "
+                               "scales with the area)")
 
 
 @dataclass(frozen=True)
@@ -330,6 +352,7 @@ class Settings:
     ba: BaSettings = _f(BaSettings(), BaSettings.__doc__)
     refine: RefineSettings = _f(RefineSettings(), RefineSettings.__doc__)
     mesh: MeshSettings = _f(MeshSettings(), MeshSettings.__doc__)
+    reloc: RelocSettings = _f(RelocSettings(), RelocSettings.__doc__)
     run: RunSettings = _f(RunSettings(), RunSettings.__doc__)
 
     @classmethod

@@ -106,47 +106,78 @@ def bundle_adjust(ctx: Context, s: RunState) -> RunState:
     return dataclasses.replace(s.with_pool(pool), poses=poses, camera=camera)
 
 
-def refine_frames(keyframes: list[int], tracked: list[int], views: str, max_views: int) -> list[int]:
+#: bytes a pixel of one refinement view as ``Views`` holds it: float32 rgb (12), depth, confidence
+#: and static (4 each)
+VIEW_BYTES_PER_PIXEL: int = 24
+
+
+def thinned(frames: list[int], n: int) -> list[int]:
+    """At most ``n`` of ``frames`` (sorted), evenly spread (the first kept, and the last when n > 1)."""
+    if len(frames) <= n:
+        return list(frames)
+    return [frames[i] for i in np.unique(np.linspace(0, len(frames) - 1, n).round().astype(int))] if n > 0 else []
+
+
+def view_budget(max_view_mib: float, view_bytes: int) -> int | None:
+    """How many views fit refine.max_view_mib MiB of ``view_bytes`` each (None: no limit; at least 1)."""
+    if max_view_mib is None or max_view_mib <= 0 or view_bytes <= 0:
+        return None
+    return max(int(max_view_mib * 2**20) // int(view_bytes), 1)
+
+
+def refine_frames(keyframes: list[int], tracked: list[int], views: str, max_views: int,
+                  max_view_mib: float = 0.0, view_bytes: int = 0) -> list[int]:
     """The frames the global refinement fits: the keyframes, and with views='all' the other
     tracked frames too, evenly thinned so that at most max_views frames are held (keyframes
-    always stay)."""
+    always stay), and, with ``max_view_mib`` > 0, no more than fit that many MiB of
+    ``view_bytes`` each: a memory bound, so that when the keyframes alone are over it they are
+    thinned too (evenly)."""
     kf = sorted(set(keyframes))
+    fit = view_budget(max_view_mib, view_bytes)
+    if fit is not None and len(kf) >= fit:
+        return thinned(kf, fit)
     if views == "keyframes":
         return kf
     others = sorted(set(tracked) - set(kf))
-    room = max(max_views - len(kf), 0)
-    if len(others) > room:
-        others = [others[i] for i in np.unique(np.linspace(0, len(others) - 1, room).round().astype(int))] if room else []
-    return sorted(kf + others)
+    room = max((max_views if fit is None else min(max_views, fit)) - len(kf), 0)
+    return sorted(kf + thinned(others, room))
 
 
 def refine_views(ctx: Context, s: RunState) -> tuple[list[int], Views]:
     """The refinement's views: the keyframes with their pseudo-depth, every other frame (refine.views:
     all) by its colour off its motion mask (a region a mover hid in every keyframe is filled from
-    the frames that saw it). -> (frames, Views)."""
+    the frames that saw it), as many as refine.max_views and refine.max_view_mib allow. Each of
+    Views' arrays is filled on the host and moved to the device before the next one is made (the
+    host holds at most one: the images, half of the views' bytes). -> (frames, Views)."""
     w, h = ctx.size
     r = ctx.cfg["refine"]
-    frames = refine_frames(s.keyframes.frames, s.poses.tracked(), r["views"], int(r["max_views"]))
-    rgb, depth, conf, static, w2c, used = [], [], [], [], [], []
-    for t in frames:
-        k = s.keyframes.get(t)
-        if k is not None:
-            rgb.append(k.rgb), depth.append(k.depth), conf.append(k.confidence), static.append(k.static)
-            w2c.append(invert(s.poses.c2w[t])), used.append(t)
-            continue
-        img = ctx.view_rgb(t)
-        if img is None:
-            continue
-        used.append(t)
-        rgb.append(img.astype(np.float32) / 255.0)
-        depth.append(np.zeros((h, w), np.float32)), conf.append(np.zeros((h, w), np.float32))
+    max_mib = float(r["max_view_mib"])
+    if not np.isfinite(max_mib) or max_mib < 0:
+        raise InputError(f"config refine.max_view_mib = {r['max_view_mib']!r}: expected MiB >= 0 (0: no limit)")
+    frames = refine_frames(s.keyframes.frames, s.poses.tracked(), r["views"], int(r["max_views"]), max_mib,
+                           VIEW_BYTES_PER_PIXEL * w * h)
+    store = s.keyframes
+    is_kf = {t: store.slot(t) is not None for t in frames}
+    used = [t for t in frames if is_kf[t] or ctx.view_rgb(t) is not None]
+    zeros = np.zeros((h, w), np.float32)
+
+    def other_static(t):
         m = s.masks.get(t)
-        static.append(np.ones((h, w), np.float32) if m is None else (~m).astype(np.float32))
-        w2c.append(invert(s.poses.c2w[t]))
-    views = Views(rgb=jnp.asarray(np.stack(rgb)), depth=jnp.asarray(np.stack(depth)),
-                  confidence=jnp.asarray(np.stack(conf)), static=jnp.asarray(np.stack(static)),
-                  w2c=jnp.asarray(np.stack(w2c), jnp.float32))
-    return used, views
+        return np.ones((h, w), np.float32) if m is None else (~m).astype(np.float32)
+
+    others = {"rgb": lambda t: ctx.view_rgb(t).astype(np.float32) / 255.0, "depth": lambda t: zeros,
+              "confidence": lambda t: zeros, "static": other_static}
+
+    def stacked(name: str, shape: tuple):
+        out = np.empty((len(used),) + shape, np.float32)
+        for i, t in enumerate(used):
+            out[i] = store.array(t, name) if is_kf[t] else others[name](t)
+        return jnp.asarray(out)
+
+    rgb = stacked("rgb", (h, w, 3))  # the largest first: the host copy of the others is smaller
+    depth, conf, static = (stacked(name, (h, w)) for name in ("depth", "confidence", "static"))
+    w2c = np.stack([invert(s.poses.c2w[t]) for t in used])
+    return used, Views(rgb=rgb, depth=depth, confidence=conf, static=static, w2c=jnp.asarray(w2c, jnp.float32))
 
 
 def refine(ctx: Context, s: RunState, iters: int, seed: int, *, reset: bool, final: bool = False) -> RunState:

@@ -29,6 +29,7 @@ from rosejax.core.types import Camera
 from rosejax.errors import InputError
 from rosejax.frontend import depth as frontend
 from rosejax.frontend import flow as flowmod
+from rosejax.frontend import reloc
 from rosejax.frontend.masks import MotionMasker, anchored_in_mask
 from rosejax.pipeline.context import Context, prior_depth
 from rosejax.pipeline.records import FrontEnd, Keyframe, KeyframeStore, Poses, RunState, invert
@@ -45,6 +46,9 @@ LOSS_ALARM_FACTOR: float = 3.0
 #: ... the median of the last LOSS_WINDOW finite losses, once more than LOSS_MIN_HISTORY are known
 LOSS_WINDOW: int = 50
 LOSS_MIN_HISTORY: int = 10
+#: a PnP that holds with fewer inliers than this makes the frame a keyframe (keyframe_due; twice the
+#: fewest PnP accepts: the margin before the next frame's PnP fails)
+WEAK_TRACKING_INLIERS: int = 2 * frontend.PNP_MIN_INLIERS
 #: online free-space carving: a keyframe carves with its pixels of at least this pseudo-depth
 #: confidence (static ones only; a property of the depth filter's confidence scale) ...
 CARVE_MIN_CONFIDENCE: float = 0.5
@@ -311,13 +315,17 @@ def pose_guess(ctx: Context, s: RunState, t: int, rgb: np.ndarray):
     return fl, guess, guess.T_rt @ invert(f.kf_pose)
 
 
-def keyframe_due(ctx: Context, kf: int, t: int, fl, pnp_ok: bool) -> bool:
+def keyframe_due(ctx: Context, kf: int, t: int, fl, pnp_ok: bool, inliers: int | None = None) -> bool:
     """The keyframe policy: frame t becomes a keyframe when the median flow from keyframe ``kf``
     exceeds keyframes.flow_px (at REFERENCE_WIDTH), after keyframes.max_gap frames, when PnP
-    failed, and at the last frame."""
+    failed, and at the last frame; with reloc.enabled also when PnP held with fewer than
+    WEAK_TRACKING_INLIERS ``inliers`` (the keyframe's depth is running out: a relocalised keyframe
+    holds the map's depth only where its render agrees with the frame; without a new keyframe the
+    next frames' PnP fails on it)."""
     kc = ctx.cfg["keyframes"]
+    weak = inliers is not None and pnp_ok and inliers < WEAK_TRACKING_INLIERS and reloc_settings(ctx)["enabled"]
     return (frontend.median_flow(fl) > kc["flow_px"] * ctx.px or t - kf >= kc["max_gap"] or not pnp_ok
-            or t == ctx.n - 1)
+            or t == ctx.n - 1 or weak)
 
 
 def keyframe_depth(ctx: Context, s: RunState, t: int, fl, guess, is_kf: bool):
@@ -381,18 +389,45 @@ def checked_pose(ctx: Context, front: FrontEnd, t: int, out: StepOutputs, guess,
 
 def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
     """Frame t: pose guess, motion mask, keyframe decision, then the step (keyframe: track, spawn,
-    map; otherwise track only), and the trajectory."""
+    map; otherwise track only), and the trajectory. With reloc.enabled, a frame without texture,
+    or whose PnP failed and whose tracked pose the map does not confirm (:func:`map_check`), is
+    lost (no pose, not masked, not mapped); it and every frame after it try to relocalise
+    (:func:`relocalise`)."""
     rgb = ctx.cache.rgb(t)
     if rgb is None:
         return s
+    rc = reloc_settings(ctx)
+    tex = None
+    if rc["enabled"]:
+        tex = reloc.texture(rgb)
+        why = reloc.textureless(tex, s.front.sharpness, rc["min_contrast"], rc["min_sharpness"])
+        if why is not None:
+            return lose_frame(ctx, s, t, why)
+        if s.front.lost_since is not None:
+            return relocalise(ctx, s, t, rgb, tex)
     fl, guess, w2c_guess = pose_guess(ctx, s, t, rgb)
+    verdict = None
     if not guess.ok:
         s = dataclasses.replace(s, front=dataclasses.replace(s.front, failures=s.front.failures + (t,)))
+        if rc["enabled"]:
+            why, verdict = lost_after_pnp_failure(ctx, s, t, rgb, guess, w2c_guess)
+            if why is not None:  # lost here: this very frame may relocalise (a cut to a mapped view)
+                return relocalise(ctx, lose_frame(ctx, s, t, why, count=False), t, rgb, tex)
+            if verdict is not None:  # the map's pose, not constant velocity's, for the step and the depth
+                w2c_guess, guess = verdict.w2c, frontend.PoseGuess(verdict.w2c @ s.front.kf_pose, guess.inliers, False)
         ctx.log(f"warning: frame {t}: PnP against keyframe {s.front.kf} failed ({guess.inliers} inliers); "
-                "tracking from constant velocity and making it a keyframe")
+                "tracking from " + ("the map's pose" if verdict is not None else "constant velocity")
+                + " and making it a keyframe")
     s, mask_t = motion_mask(ctx, s, t, rgb, w2c_guess)
     static_t = (~mask_t).astype(np.float32)
-    depth_t, weight_t = keyframe_depth(ctx, s, t, fl, guess, keyframe_due(ctx, s.front.kf, t, fl, guess.ok))
+    depth_t, weight_t = keyframe_depth(ctx, s, t, fl, guess, keyframe_due(ctx, s.front.kf, t, fl, guess.ok,
+                                                                          guess.inliers))
+    if depth_t is not None and verdict is not None and ctx.mode == "monocular":
+        # the flow that failed PnP carries little depth: the map's, where it is the better known
+        # (else the next frames' PnP fails on this keyframe too, and so on)
+        use = (verdict.depth > 0) & (weight_t < frontend.DEPTH_CARRY_CAP)
+        depth_t = np.where(use, verdict.depth, depth_t).astype(np.float32)
+        weight_t = np.where(use, frontend.DEPTH_CARRY_CAP, weight_t).astype(np.float32)
     is_kf = depth_t is not None
     if is_kf:
         s, out = add_keyframe(ctx, s, t, w2c_guess, depth_t, weight_t, track=True,
@@ -404,10 +439,189 @@ def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
     poses = s.poses.with_frame(t, w2c_t, t if is_kf else front.kf, front.kf_pose)
     if is_kf:
         front = dataclasses.replace(front, kf=t, kf_pose=poses.c2w[t], kf_depth=depth_t, kf_weight=weight_t)
+    if tex is not None:
+        front = dataclasses.replace(front, sharpness=(front.sharpness + (tex.sharpness,))[-reloc.SHARPNESS_WINDOW:])
     s = dataclasses.replace(s, poses=poses, front=dataclasses.replace(front, prev=(front.prev + (t,))[-2:]))
     if ctx.progress is not None:
         ctx.progress(t, ctx.n, dict(loss=loss, keyframes=len(s.keyframes), gaussians=int(out.n_active)))
     return s
+
+
+# --- tracking loss and relocalisation (rosejax.frontend.reloc, docs/design/reloc.md) -------------
+
+
+def reloc_settings(ctx: Context) -> dict:
+    """The reloc section (its defaults where the config predates it: a recording's, a checkpoint's)."""
+    from rosejax.config.schema import RelocSettings
+
+    r = {**dataclasses.asdict(RelocSettings()), **ctx.cfg.get("reloc", {})}
+    reloc.check_settings(r)
+    return r
+
+
+def map_render(ctx: Context, s: RunState, w2c: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """The static map's depth (0: transparent) and colour (uint8) at a pose, for ``camera``."""
+    cap = capacity_for(int(s.capacity * (camera.width / s.camera.width) ** 2))
+    T = jnp.asarray(w2c, jnp.float32)
+    while True:
+        d, c, over = map_view(s.pool, T, camera, cap)
+        if not bool(over) or cap >= MAX_CAPACITY:
+            return np.asarray(d), np.asarray(c).astype(np.uint8)
+        cap *= 2
+
+
+def map_check(ctx: Context, s: RunState, rgb: np.ndarray, w2c: np.ndarray) -> reloc.Verdict:
+    """A pose of frame ``rgb`` judged against the map (reloc.refine_against_map at the working
+    size; the inlier threshold scales with the image's area)."""
+    rc = reloc_settings(ctx)
+    need = max(frontend.PNP_MIN_INLIERS, int(round(rc["min_inliers"] * ctx.px ** 2)))
+    return reloc.refine_against_map(lambda T: map_render(ctx, s, T, s.camera), rgb, w2c, np.asarray(s.camera.K, np.float64),
+                                    preset=ctx.cfg["flow"]["preset"], dis=ctx.dis, min_cover=rc["min_cover"],
+                                    min_inliers=need, min_zncc=rc["min_zncc"])
+
+
+def lost_after_pnp_failure(ctx: Context, s: RunState, t: int, rgb: np.ndarray, guess,
+                           w2c_guess) -> tuple[str | None, reloc.Verdict | None]:
+    """Whether frame t, whose PnP failed, is lost: the step tracks it from the constant-velocity
+    guess against the map (a trial: its state is dropped), and the map judges the tracked pose as
+    it judges a relocalisation (:func:`map_check`). -> (why it is lost, None when it is not; the
+    map's verdict: its refined pose and depth there; None: an empty map)."""
+    if int(jnp.sum(s.pool.active)) == 0:
+        return None, None
+    w, h = ctx.size
+    inp = step_inputs(rgb, np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.ones((h, w), np.float32),
+                      s.camera, ctx.params.tracking, w2c_guess, s.front.affine, track=True, keyframe=False, map_iters=0,
+                      frame_id=t, timestamp=float(ctx.seq.timestamps[t]), track_depth=False, feature_dim=s.feature_dim)
+    with ctx.log.stage("reloc"):
+        _, out = run_step(ctx, s, inp, False)
+        w2c = np.asarray(out.w2c, np.float64)
+        v = map_check(ctx, s, rgb, w2c if np.all(np.isfinite(w2c)) else w2c_guess)
+    if v.accepted:
+        ctx.log(f"frame {t}: PnP failed but the map confirms the tracked pose ({v.inliers} inliers against its "
+                f"render, ZNCC {v.zncc:.2f}): not lost")
+        return None, v
+    return (f"PnP against keyframe {s.front.kf} failed ({guess.inliers} inliers) and the map does not confirm the "
+            f"tracked pose ({v.inliers} inliers against its render, ZNCC {v.zncc:.2f}, {v.cover:.0%} covered)"), v
+
+
+def lose_frame(ctx: Context, s: RunState, t: int, why: str, count: bool = True) -> RunState:
+    """Frame t is lost: no pose, no mask, no mapping; the first of a loss is logged. ``count``
+    false: the loss starts at t but t itself is still to try a relocalisation (:func:`relocalise`
+    counts it when that fails)."""
+    f = s.front
+    events, since = f.loss_events, f.lost_since
+    if since is None:
+        since = t
+        events = events + ({"frame": t, "reason": why},)
+        ctx.log(f"warning: frame {t}: tracking lost: {why}; the frames get no pose and are not mapped until one "
+                "relocalises against the mapped keyframes")
+    lost = f.lost + (t,) if count else f.lost
+    s = dataclasses.replace(s, front=dataclasses.replace(f, lost_since=since, lost=lost, loss_events=events))
+    if count and ctx.progress is not None:
+        ctx.progress(t, ctx.n, dict(loss=float("nan"), keyframes=len(s.keyframes), gaussians=int(jnp.sum(s.pool.active))))
+    return s
+
+
+def keyframe_rgb(store, k: int) -> np.ndarray:
+    """Keyframe k's image (uint8), read alone where the store can."""
+    return store.rgb_u8(k) if hasattr(store, "rgb_u8") else store.get(k).rgb_u8()
+
+
+def reloc_hypotheses(ctx: Context, s: RunState, rgb: np.ndarray) -> tuple[list[reloc.Hypothesis], dict]:
+    """Pose hypotheses of a lost frame, most inliers first: DIS flow + PnP from the last reference
+    keyframe (the camera came back) and from the best candidate, ORB + PnP against it and the
+    reloc.candidates keyframes most like the frame by the global descriptor. -> (hypotheses, the
+    keyframes' descriptors: FrontEnd.reloc_descriptors with the ones computed here)."""
+    rc, f, store = reloc_settings(ctx), s.front, s.keyframes
+    K = np.asarray(s.camera.K, np.float64)
+    c2w, preset = s.poses.c2w, ctx.cfg["flow"]["preset"]
+
+    def depth_of(k: int):
+        if k == f.kf:
+            return f.kf_depth, f.kf_weight
+        kf = store.get(k)
+        return kf.depth, reloc.weight_from_confidence(kf.confidence)
+
+    descs = dict(f.reloc_descriptors)
+    for k in store.frames:
+        if k not in descs:
+            descs[k] = reloc.global_descriptor(keyframe_rgb(store, k))
+    ranked = reloc.rank_keyframes(reloc.global_descriptor(rgb), list(descs.items()), int(rc["candidates"]))
+    cands = [f.kf] + [k for k in ranked if k != f.kf]
+    hyps = []
+    for k in cands[:2]:
+        d, wt = depth_of(k)
+        h = reloc.flow_hypothesis(keyframe_rgb(store, k), rgb, d, wt, c2w[k], K, keyframe=k, preset=preset, dis=ctx.dis)
+        if h is not None:
+            hyps.append(h)
+    orb_t = reloc.OrbFrame(rgb, rc["orb_features"])
+    for k in cands:
+        d, wt = depth_of(k)
+        h = reloc.orb_hypothesis(orb_t, reloc.OrbFrame(keyframe_rgb(store, k), rc["orb_features"]), d, wt, c2w[k], K,
+                                 keyframe=k, threshold_px=reloc.ORB_THRESHOLD_PX * ctx.px,
+                                 min_inliers=int(rc["orb_min_inliers"]))
+        if h is not None:
+            hyps.append(h)
+    return sorted(hyps, key=lambda h: (-h.inliers, h.keyframe, h.via)), descs
+
+
+def relocalise(ctx: Context, s: RunState, t: int, rgb: np.ndarray, tex) -> RunState:
+    """A lost frame t tries to relocalise: its pose hypotheses (:func:`reloc_hypotheses`) are
+    judged against the map (``reloc.refine_against_map``), the best reloc.candidates + 1 of them,
+    until one is accepted; then frame t becomes a keyframe at that pose whose pseudo-depth is the
+    map's (the sensor's / prior's in those modes), tracking resumes from it, and the masker's
+    local window starts afresh. Otherwise t is lost too."""
+    rc = reloc_settings(ctx)
+    best, hyps = None, []
+    with ctx.log.stage("reloc"):
+        if len(s.keyframes) and int(jnp.sum(s.pool.active)):
+            hyps, descs = reloc_hypotheses(ctx, s, rgb)
+            s = dataclasses.replace(s, front=dataclasses.replace(s.front, reloc_descriptors=descs))
+        for h in hyps[:int(rc["candidates"]) + 1]:
+            v = map_check(ctx, s, rgb, h.w2c)
+            if best is None or (v.accepted, v.zncc) > (best[1].accepted, best[1].zncc):
+                best = (h, v)
+            if v.accepted:
+                break
+    if best is None or not best[1].accepted:
+        return lose_frame(ctx, s, t, "")
+    h, v = best
+    f = s.front
+    lost_from, n_lost = f.lost_since, t - f.lost_since
+    depth_t = prior_depth(ctx, t) if ctx.mode != "monocular" else None
+    if depth_t is None:
+        depth_t = v.depth.astype(np.float32)
+    weight_t = np.where(depth_t > 0, frontend.DEPTH_CARRY_CAP, 0.0).astype(np.float32)
+    forget_window(s.masker)
+    s, mask_t = motion_mask(ctx, s, t, rgb, v.w2c)
+    static_t = (~mask_t).astype(np.float32)
+    s, out = add_keyframe(ctx, s, t, v.w2c, depth_t, weight_t, track=True, iters=int(ctx.cfg["mapping"]["iters"]),
+                          static=static_t)
+    guess = frontend.PoseGuess(np.eye(4), v.inliers, True)
+    front, w2c_t, loss = checked_pose(ctx, s.front, t, out, guess, v.w2c)
+    poses = s.poses.with_frame(t, w2c_t, t, np.eye(4))
+    event = {"frame": t, "keyframe": h.keyframe, "via": h.via, "lost_from": lost_from, "lost_frames": n_lost,
+             "matches": h.inliers, "inliers": v.inliers, "zncc": round(v.zncc, 3), "cover": round(v.cover, 3)}
+    after = f"after {n_lost} lost frames ({lost_from}-{t - 1})" if n_lost else "at once (the frame it was lost at)"
+    ctx.log(f"frame {t}: relocalised against keyframe {h.keyframe} {after}: {h.via} PnP {h.inliers} inliers, then "
+            f"{v.inliers} against the map's render, ZNCC {v.zncc:.2f} over {v.cover:.0%} of the frame; tracking "
+            "resumes from it as a keyframe")
+    front = dataclasses.replace(front, kf=t, kf_pose=poses.c2w[t], kf_depth=depth_t, kf_weight=weight_t * static_t,
+                                prev=(t,), lost_since=None, relocalised=front.relocalised + (event,),
+                                sharpness=(front.sharpness + (tex.sharpness,))[-reloc.SHARPNESS_WINDOW:])
+    s = dataclasses.replace(s, poses=poses, front=front)
+    if ctx.progress is not None:
+        ctx.progress(t, ctx.n, dict(loss=loss, keyframes=len(s.keyframes), gaussians=int(out.n_active)))
+    return s
+
+
+def forget_window(masker) -> None:
+    """After a relocalisation the masker's local window (the frames before the loss, seen from
+    elsewhere) must not vote on the new frames: it starts afresh (the long-term keyframes stay)."""
+    st = getattr(masker, "state", None)
+    if st is not None and hasattr(st, "recent"):
+        st.recent = []
+        st.prev_flows = {}
 
 
 def finish(ctx: Context, s: RunState) -> RunState:
@@ -418,4 +632,4 @@ def finish(ctx: Context, s: RunState) -> RunState:
         raise InputError(f"{ctx.seq.path}: fewer than 2 usable frames")
     if float(ctx.cfg["mapping"]["carve"]) > 0:
         ctx.log(f"online free-space carving: {s.front.carved} Gaussians that a keyframe saw through removed")
-    return dataclasses.replace(s, masks=dict(s.masker.masks))
+    return dataclasses.replace(s, masks=s.masker.masks.copy())

@@ -44,6 +44,11 @@ class RunResult:
     models: dict = field(default_factory=dict)
     #: the time budget: stage -> {"s", "s_per_frame"} (RunLog.budget)
     budget: dict = field(default_factory=dict)
+    #: tracking loss (rosejax.frontend.reloc): the frames lost (no pose: frame_ok False), each loss
+    #: ({frame, reason}) and each relocalisation ({frame, keyframe, via, lost_from, lost_frames, ...})
+    lost: list = field(default_factory=list)
+    loss_events: list = field(default_factory=list)
+    relocalised: list = field(default_factory=list)
 
 
 def feature_pictures(feats: list[np.ndarray], n_sample: int = 20000, seed: int = 0) -> list[np.ndarray]:
@@ -100,7 +105,30 @@ def run_result(ctx: Context, s: RunState) -> RunResult:
                      failures=list(s.front.failures), frame_ms=ctx.log.frame_ms, masks=s.masks,
                      mask_log=list(s.mask_log), semantics=feature_pictures(kf_feats) if kf_feats else [],
                      feature_provider=s.semantic[0].name if s.semantic is not None else "off",
-                     models=models_used(ctx, s), budget=budget)
+                     models=models_used(ctx, s), budget=budget, lost=list(s.front.lost),
+                     loss_events=list(s.front.loss_events), relocalised=list(s.front.relocalised))
+
+
+def frame_status(result: RunResult) -> list[str]:
+    """Each input frame's status for frames.txt: tracked, relocalised (the frame a relocalisation
+    accepted; tracked from there), lost (tracking lost: no pose) or unread (could not be read)."""
+    lost, reloc = set(result.lost), {e["frame"] for e in result.relocalised}
+    return ["lost" if i in lost else "unread" if not ok else "relocalised" if i in reloc else "tracked"
+            for i, ok in enumerate(result.frame_ok)]
+
+
+def loss_metrics(result: RunResult) -> dict:
+    """metrics.json's record of the tracking losses: the lost frames (and as ranges), each loss's
+    first frame and reason, each relocalisation."""
+    lost = sorted(int(i) for i in result.lost)
+    ranges, start = [], None
+    for k, i in enumerate(lost):
+        start = i if start is None else start
+        if k + 1 == len(lost) or lost[k + 1] != i + 1:
+            ranges.append(f"{start}-{i}" if i > start else f"{start}")
+            start = None
+    return dict(lost_count=len(lost), lost_ranges=ranges, lost_frames=lost, losses=list(result.loss_events),
+                relocalised=list(result.relocalised))
 
 
 def models_used(ctx: Context, s: RunState) -> dict:

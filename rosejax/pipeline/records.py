@@ -2,13 +2,15 @@
 
 - :class:`KeyframeStore` owns every keyframe's image, pseudo-depth, confidence and static mask.
   The step's ring (``SlamState.keyframes``), the masker's long-term candidates and the carving
-  window are fed from it.
+  window are fed from it; it holds them compactly, the older keyframes' arrays on disk
+  (``rosejax.pipeline.kfstore``).
 - :class:`Poses` owns the poses: camera-to-world of every frame, whether it was tracked, its
   reference keyframe and its pose relative to it. The front end writes it; the bundle adjustment
   and the refinement rewrite it (``reanchored`` keeps each frame on its reference keyframe).
 - :class:`FrontEnd` owns what the frame-to-frame loop carries: the current reference keyframe, its
   pseudo-depth, the last frames (constant velocity), the exposure, the tracking-loss history, the
-  bundle adjustment's non-keyframe observations and the carving window.
+  bundle adjustment's non-keyframe observations, the carving window, and the lost frames and
+  relocalisations.
 - :class:`RunState` holds them with the step's pytree (``slam``), the motion masker and the
   output mask store. Stages take a RunState and return a new one (``dataclasses.replace``).
 """
@@ -22,59 +24,13 @@ import numpy as np
 
 from rosejax.core.state import SlamState
 from rosejax.core.types import Camera
+from rosejax.frontend.masks.store import MaskStore
+from rosejax.pipeline.kfstore import Keyframe, KeyframeStore  # noqa: F401 (the store lives there)
 
 
 def invert(T: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform inverse (host, float64)."""
     return np.linalg.inv(T)
-
-
-@dataclass(frozen=True)
-class Keyframe:
-    frame: int
-    rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
-    depth: np.ndarray  # (H, W) pseudo-depth (0: none)
-    confidence: np.ndarray  # (H, W) its confidence, zero on the motion mask
-    static: np.ndarray  # (H, W) float32, 1 = static
-
-    def rgb_u8(self) -> np.ndarray:
-        return np.rint(self.rgb * 255).astype(np.uint8)
-
-
-@dataclass(frozen=True)
-class KeyframeStore:
-    items: tuple[Keyframe, ...] = ()
-
-    @property
-    def frames(self) -> list[int]:
-        return [k.frame for k in self.items]
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def slot(self, frame: int) -> int | None:
-        """The keyframe's index in the store (None: not a keyframe)."""
-        for s, k in enumerate(self.items):
-            if k.frame == frame:
-                return s
-        return None
-
-    def get(self, frame: int) -> Keyframe | None:
-        s = self.slot(frame)
-        return None if s is None else self.items[s]
-
-    def added(self, kf: Keyframe) -> KeyframeStore:
-        return KeyframeStore(self.items + (kf,))
-
-    def with_static(self, frame: int, static: np.ndarray, *, mask_confidence: bool) -> KeyframeStore:
-        """Keyframe ``frame`` with a new static mask; ``mask_confidence``: its confidence is zeroed
-        on the new mask too (a mover's pseudo-depth is meaningless)."""
-        s = self.slot(frame)
-        k = self.items[s]
-        conf = k.confidence * static if mask_confidence else k.confidence
-        items = list(self.items)
-        items[s] = dataclasses.replace(k, static=static, confidence=conf)
-        return KeyframeStore(tuple(items))
 
 
 @dataclass(frozen=True)
@@ -131,6 +87,14 @@ class FrontEnd:
     extra_views: dict = field(default_factory=dict)
     carve_views: tuple = ()  # (w2c, carving depth) of the last keyframes
     carved: int = 0  # Gaussians removed by the online carving
+    #: tracking loss (rosejax.frontend.reloc): the first frame of the current loss (None: tracking)
+    lost_since: int | None = None
+    lost: tuple[int, ...] = ()  # every frame the run lost: no pose, not masked, not mapped
+    loss_events: tuple[dict, ...] = ()  # {frame, reason} of each loss
+    relocalised: tuple[dict, ...] = ()  # {frame, keyframe, via, lost_from, lost_frames, inliers, zncc} per recovery
+    sharpness: tuple[float, ...] = ()  # of the recent tracked frames (the blur test's reference)
+    #: keyframe -> its global descriptor (reloc.global_descriptor), computed when a relocalisation first needs it
+    reloc_descriptors: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -145,12 +109,16 @@ class RunState:
     front: FrontEnd | None
     masker: object  # rosejax.frontend.masks.MotionMasker: the online masks and their history
     #: frame -> (H, W) bool dynamic: the masks the run outputs (the masker's online masks, then
-    #: the offline rounds')
-    masks: dict = field(default_factory=dict)
+    #: the offline rounds'), held packed (a MaskStore: any mapping given is packed)
+    masks: MaskStore = field(default_factory=MaskStore)
     mask_log: tuple = ()  # per-frame motion-mask statistics
     semantic: object = None  # (provider, frozen auto-encoder) or None
     feature_dim: int = 1
     refine_views: int = 0  # frames the last refinement fitted (for the log)
+
+    def __post_init__(self):
+        if not isinstance(self.masks, MaskStore):  # a long clip has one mask a frame: 1 bit a pixel
+            object.__setattr__(self, "masks", MaskStore(self.masks))
 
     @property
     def pool(self):

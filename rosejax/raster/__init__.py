@@ -35,11 +35,19 @@ def _projected_extent(gaussians, world_to_camera, camera):
     return proj, footprint_extent(proj)
 
 
+def _count_jax(gaussians, world_to_camera, camera):
+    proj, ext = _projected_extent(gaussians, world_to_camera, camera)
+    return count_intersections(proj.means2d, ext, proj.visible, camera.width, camera.height)
+
+
 @jax.jit
 def required_capacity(gaussians: Gaussians, world_to_camera: Float[Array, "4 4"], camera: Camera) -> Int[Array, ""]:
     """Number of (Gaussian, tile) intersections ``render`` needs for this view."""
-    proj, ext = _projected_extent(gaussians, world_to_camera, camera)
-    return count_intersections(proj.means2d, ext, proj.visible, camera.width, camera.height)
+    if native.render_native_applies(gaussians, world_to_camera, camera):
+        # the projection that render_with_capacity runs on the CPU: the very same boxes
+        return jax.lax.platform_dependent(gaussians, world_to_camera, camera, cpu=native.count_native,
+                                          default=_count_jax)
+    return _count_jax(gaussians, world_to_camera, camera)
 
 
 def capacity_for(n_intersections: int) -> int:
@@ -61,28 +69,42 @@ def render_with_capacity(
     If the view needs more than ``capacity`` intersections, ``overflow`` is True and every
     output is NaN, so the shortfall can never pass silently; grow with ``capacity_for``.
     """
-    w, h = camera.width, camera.height
-    proj, ext = _projected_extent(gaussians, world_to_camera, camera)
-    # C binning on the CPU when it was built, numpy / XLA otherwise (identical lists)
-    bins = native.bin_auto(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
-    d = gaussians.features.shape[1]
-    values = jnp.concatenate([gaussians.colors, proj.depths[:, None], gaussians.features], axis=1)
-    # C kernel on the CPU when it was built (ROSEJAX_NATIVE=0 turns it off), pure JAX elsewhere;
-    # an empty map is handled there too
-    acc, t_final = native.composite_auto(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
-    color = acc[..., :3]
+    world_to_camera = jnp.asarray(world_to_camera)
+    if native.render_native_applies(gaussians, world_to_camera, camera):
+        # on the CPU the whole render (projection, binning, compositing and their backward) is
+        # one C call each way; elsewhere the JAX projection and compositing
+        color, depth, features, t_final, n_isect = jax.lax.platform_dependent(
+            gaussians, world_to_camera, camera,
+            cpu=lambda g, w2c, cam: native.render_native(g, w2c, cam, capacity),
+            default=lambda g, w2c, cam: _render_jax(g, w2c, cam, capacity))
+    else:
+        color, depth, features, t_final, n_isect = _render_jax(gaussians, world_to_camera, camera, capacity)
     if background is not None:
         color = color + t_final[..., None] * jnp.asarray(background, jnp.float32)
-    overflow = bins.n_intersections > capacity
+    overflow = n_isect > capacity
     poison = jnp.where(overflow, jnp.nan, 0.0)
     return RenderOutput(
         color=color + poison,
-        depth=acc[..., 3] + poison,
-        features=acc[..., 4 : 4 + d] + poison,
+        depth=depth + poison,
+        features=features + poison,
         alpha=1.0 - t_final + poison,
-        n_intersections=bins.n_intersections,
+        n_intersections=n_isect,
         overflow=overflow,
     )
+
+
+def _render_jax(gaussians, world_to_camera, camera, capacity):
+    """The render with the JAX projection: color (no background), depth, features, T_final and
+    the required capacity. Its binning and compositing are the C ones on the CPU when the
+    library is built (ROSEJAX_NATIVE=0 turns them off), pure JAX elsewhere; an empty map is
+    handled there too."""
+    w, h = camera.width, camera.height
+    proj, ext = _projected_extent(gaussians, world_to_camera, camera)
+    bins = native.bin_auto(proj.means2d, proj.depths, ext, proj.visible, w, h, capacity)
+    d = gaussians.features.shape[1]
+    values = jnp.concatenate([gaussians.colors, proj.depths[:, None], gaussians.features], axis=1)
+    acc, t_final = native.composite_auto(proj.means2d, proj.conics, proj.opacities, values, bins, w, h)
+    return acc[..., :3], acc[..., 3], acc[..., 4 : 4 + d], t_final, bins.n_intersections
 
 
 def _is_traced(*trees) -> bool:

@@ -1,5 +1,15 @@
-"""Native (C, OpenMP) CPU compositing and binning: the same functions as ``rasterize.composite``
-and ``rasterize.bin_gaussians``.
+"""Native (C, OpenMP) CPU rendering: the whole render in one call each way, and the
+compositing and the binning on their own (the same functions as ``rasterize.composite`` and
+``rasterize.bin_gaussians``).
+
+``render_native`` is what ``render_with_capacity`` runs on the CPU: projection and EWA
+footprint (as ``project.project`` / ``footprint_extent``, in double precision), binning and
+compositing in one C call, and their backward (the compositing's, then the projection's chain
+rule: Gaussian fields, pose, intrinsics) in one more, behind one ``jax.custom_vjp``. The
+forward hands its bins and projection to the backward (no re-binning, no re-projection).
+``count_native`` is ``required_capacity`` by the same projection (so a capacity sized by it
+always fits). These calls are XLA FFI custom calls (``jax.ffi``: XLA's buffers in and out, no
+host callback) when this jax has them, else ``jax.pure_callback``; the same C code either way.
 
 ``composite_native`` has the signature and the outputs of ``rasterize.composite`` and is a
 ``jax.custom_vjp`` whose forward and backward run the C kernels of ``_native/raster.c``
@@ -13,9 +23,11 @@ it on the CPU when the library is built.
 
 The library is the optional extension module ``rosejax.raster._rasterc`` built by setup.py;
 ``available()`` says whether it was built and loads, ``info()`` what it runs. Environment (read
-once): ``ROSEJAX_NATIVE=0`` turns it off; ``ROSEJAX_NATIVE_ISA=base|avx2`` caps the kernels
-(default: the best of baseline / AVX2+FMA / AVX-512 the CPU has); OpenMP threads over tiles,
-``OMP_NUM_THREADS`` as usual. Results are deterministic and independent of the thread count.
+once): ``ROSEJAX_NATIVE=0`` turns it off (the pure-JAX path everywhere);
+``ROSEJAX_NATIVE_FFI=0`` keeps the host callbacks; ``ROSEJAX_NATIVE_ISA=base|avx2`` caps the
+kernels (default: the best of baseline / AVX2+FMA / AVX-512 the CPU has); OpenMP threads over
+tiles, ``OMP_NUM_THREADS`` as usual. Results are deterministic and independent of the thread
+count.
 """
 
 from __future__ import annotations
@@ -29,13 +41,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rosejax.core.constants import ALPHA_MAX, ALPHA_MIN, TILE_SIZE, TRANSMITTANCE_MIN
+from rosejax.core.constants import ALPHA_MAX, ALPHA_MIN, DILATION_2D, NEAR_PLANE, TILE_SIZE, TRANSMITTANCE_MIN
 from rosejax.raster.rasterize import TileBins, bin_gaussians, bin_gaussians_xla, composite, tile_grid, tile_ranges
 
-__all__ = ["available", "bin_auto", "bin_native", "composite_auto", "composite_native", "info", "set_isa"]
+__all__ = ["available", "bin_auto", "bin_native", "composite_auto", "composite_native", "count_native", "info",
+           "render_native", "render_native_applies", "set_isa"]
 
 _MODULE = "rosejax.raster._rasterc"
-_ABI_VERSION = 2
+_ABI_VERSION = 3
 _ENABLED = os.environ.get("ROSEJAX_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
 
 _LIB: ctypes.CDLL | None = None
@@ -43,6 +56,7 @@ _WHY_NOT: str | None = None
 
 # the thresholds as the float32 numbers the JAX path compares against
 _AMAX, _AMIN, _TMIN = (float(np.float32(x)) for x in (ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN))
+_NEAR, _DIL = float(np.float32(NEAR_PLANE)), float(np.float32(DILATION_2D))
 
 
 def _load() -> None:
@@ -76,6 +90,18 @@ def _load() -> None:
     lib.rj_composite_bwd.restype = ctypes.c_int
     lib.rj_bin.argtypes = [p, p, p, p, p, i64, i32, i64, i64, i32, p, p, p, p]
     lib.rj_bin.restype = ctypes.c_int
+    # the whole render: gaussians (6 arrays), n, d, w2c, intrinsics, width, height, capacity, near, dilation,
+    # the three thresholds
+    scene = [p] * 6 + [i64, i32, p, p, i32, i32, i64, f32, f32, f32, f32, f32]
+    # outputs: color, depth, features, T_final, ids, tile_start, tile_count, total; the projection (or NULL)
+    lib.rj_render_fwd.argtypes = scene + [p] * 8 + [p] * 2
+    lib.rj_render_fwd.restype = ctypes.c_int
+    # inputs: the bins, the outputs and their cotangents, the projection (or NULL); outputs: the gradients
+    lib.rj_render_bwd.argtypes = scene + [p] * 3 + [p] * 8 + [p] * 2 + [p] * 8
+    lib.rj_render_bwd.restype = ctypes.c_int
+    lib.rj_render_count.argtypes = [p] * 4 + [i64, p, p, i32, i32, f32, f32, f32, p]
+    lib.rj_render_count.restype = ctypes.c_int
+    lib.rj_has_ffi.restype = ctypes.c_int
     lib.rj_isa.restype = ctypes.c_char_p
     lib.rj_set_isa.argtypes = [ctypes.c_int]
     lib.rj_set_num_threads.argtypes = [ctypes.c_int]
@@ -84,6 +110,36 @@ def _load() -> None:
 
 
 _load()
+
+# The fused render runs as XLA FFI custom calls (no host callback: XLA's own buffers in and out)
+# when this jax has jax.ffi and the library has the handlers; ROSEJAX_NATIVE_FFI=0 keeps the
+# jax.pure_callback route (same C code, same results), as does any failure to register.
+_FFI_TARGETS = {"fwd": "rosejax_render_fwd", "bwd": "rosejax_render_bwd", "count": "rosejax_render_count"}
+_FFI = False
+_FFI_WHY_NOT: str | None = None
+
+
+def _register_ffi() -> None:
+    global _FFI, _FFI_WHY_NOT
+    if _LIB is None:
+        _FFI_WHY_NOT = _WHY_NOT
+        return
+    if os.environ.get("ROSEJAX_NATIVE_FFI", "1").strip().lower() in ("0", "false", "no", "off"):
+        _FFI_WHY_NOT = "disabled by ROSEJAX_NATIVE_FFI=0"
+        return
+    try:
+        import jax.ffi as jffi
+
+        if not _LIB.rj_has_ffi():
+            raise RuntimeError("the library was built without the FFI handlers")
+        for kind, target in _FFI_TARGETS.items():
+            jffi.register_ffi_target(target, jffi.pycapsule(getattr(_LIB, f"rj_ffi_render_{kind}")), platform="cpu")
+        _FFI = True
+    except Exception as err:  # noqa: BLE001 - an older jax, or a registration it refuses: host callbacks
+        _FFI_WHY_NOT = f"{type(err).__name__}: {err}"
+
+
+_register_ffi()
 
 
 def available() -> bool:
@@ -100,7 +156,13 @@ def info() -> dict:
     if _LIB is None:
         return {"available": False, "reason": _WHY_NOT}
     return {"available": True, "path": _LIB._name, "openmp_threads": _LIB.rj_max_threads(),
-            "isa": _LIB.rj_isa().decode(), "isas_supported": list(_ISAS[: _LIB.rj_isa_supported() + 1])}
+            "isa": _LIB.rj_isa().decode(), "isas_supported": list(_ISAS[: _LIB.rj_isa_supported() + 1]),
+            "ffi": _FFI, **({} if _FFI else {"ffi_reason": _FFI_WHY_NOT})}
+
+
+def uses_ffi() -> bool:
+    """True when the fused render runs as XLA FFI custom calls (else through jax.pure_callback)."""
+    return _FFI
 
 
 def set_isa(isa: str) -> str:
@@ -281,3 +343,157 @@ def composite_auto(means2d, conics, opac, values, bins: TileBins, width: int, he
         cpu=lambda *a: composite_native(*a, width, height),
         default=lambda *a: composite(*a, width, height),
     )
+
+
+# ----------------------------------------------------------------------------------------------
+# the whole render in C: projection, footprint, binning and compositing, and their backward
+
+_FIELDS = ("means", "log_scales", "quats", "opacity_logits", "colors", "features")
+
+
+def _render_scene_args(arrays, w2c, intr, width, height, capacity):
+    means, log_scales, quats, logits, colors, features = (_f32(a) for a in arrays)
+    w2c, intr = _f32(w2c), _f32(intr)
+    n, d = features.shape
+    keep = (means, log_scales, quats, logits, colors, features, w2c, intr)
+    ptrs = tuple(a.ctypes.data for a in keep[:6])
+    args = ptrs + (n, d, w2c.ctypes.data, intr.ctypes.data, width, height, capacity, _NEAR, _DIL, _AMAX, _AMIN, _TMIN)
+    return args, keep
+
+
+_REC = 8  # floats per Gaussian in the projection the forward hands to the backward (raster.c: GP)
+
+
+def render_fwd_host(means, log_scales, quats, logits, colors, features, w2c, intr, *, width, height, capacity,
+                    residuals):
+    args, keep = _render_scene_args((means, log_scales, quats, logits, colors, features), w2c, intr, width, height,
+                                    capacity)
+    n, d = keep[5].shape
+    n_tiles = int(np.prod(tile_grid(width, height)))
+    outs = (np.empty((height, width, 3), np.float32), np.empty((height, width), np.float32),
+            np.empty((height, width, d), np.float32), np.empty((height, width), np.float32),
+            np.empty(capacity, np.int32), np.empty(n_tiles, np.int32), np.empty(n_tiles, np.int32),
+            np.zeros(1, np.int32))
+    proj = (np.empty((n, _REC), np.float32), np.empty(n, np.float32)) if residuals else ()
+    _check(_LIB.rj_render_fwd(*args, *(o.ctypes.data for o in outs), *((a.ctypes.data for a in proj) if residuals
+                                                                        else (None, None))), "render forward")
+    return outs[:7] + (outs[7][0],) + proj
+
+
+def render_bwd_host(means, log_scales, quats, logits, colors, features, w2c, intr, ids, start, count, color, depth,
+                    feat, t_final, g_color, g_depth, g_feat, g_t, rec, depths, *, width, height, capacity):
+    args, keep = _render_scene_args((means, log_scales, quats, logits, colors, features), w2c, intr, width, height,
+                                    capacity)
+    bins = (_i32(ids), _i32(start), _i32(count))
+    imgs = tuple(_f32(x) for x in (color, depth, feat, t_final, g_color, g_depth, g_feat, g_t))
+    proj = (_f32(rec), _f32(depths)) if rec is not None else ()  # None: the backward projects again
+    outs = tuple(np.empty(a.shape, np.float32) for a in keep)
+    _check(_LIB.rj_render_bwd(*args, *(a.ctypes.data for a in bins + imgs), *((a.ctypes.data for a in proj) if proj
+                                                                            else (None, None)),
+                              *(a.ctypes.data for a in outs)), "render backward")
+    return outs
+
+
+def count_host(means, log_scales, quats, logits, w2c, intr, *, width, height):
+    means, log_scales, quats, logits, w2c, intr = (_f32(a) for a in (means, log_scales, quats, logits, w2c, intr))
+    total = np.zeros(1, np.int32)
+    _check(_LIB.rj_render_count(means.ctypes.data, log_scales.ctypes.data, quats.ctypes.data, logits.ctypes.data,
+                                means.shape[0], w2c.ctypes.data, intr.ctypes.data, width, height, _NEAR, _DIL, _AMIN,
+                                total.ctypes.data), "intersection count")
+    return total[0]
+
+
+def render_native_applies(gaussians, world_to_camera, camera) -> bool:
+    """Whether ``render_native`` takes this call: the library is available, the map is not
+    empty, and every input is float32 (under x64, float64 inputs keep the JAX projection)."""
+    if _LIB is None or gaussians.means.shape[0] == 0:
+        return False
+    leaves = [getattr(gaussians, f) for f in _FIELDS] + [world_to_camera, camera.fx, camera.fy, camera.cx, camera.cy]
+    return all(jnp.result_type(x) == jnp.float32 for x in leaves)
+
+
+def _intrinsics(camera):
+    return jnp.stack([jnp.asarray(x, jnp.float32).reshape(()) for x in (camera.fx, camera.fy, camera.cx, camera.cy)])
+
+
+def _render_fwd_call(arrays, w2c, intr, width, height, capacity, residuals=False):
+    n, d = arrays[5].shape
+    n_tiles = int(np.prod(tile_grid(width, height)))
+    f32, i32 = jnp.float32, jnp.int32
+    shapes = (jax.ShapeDtypeStruct((height, width, 3), f32), jax.ShapeDtypeStruct((height, width), f32),
+              jax.ShapeDtypeStruct((height, width, d), f32), jax.ShapeDtypeStruct((height, width), f32),
+              jax.ShapeDtypeStruct((capacity,), i32), jax.ShapeDtypeStruct((n_tiles,), i32),
+              jax.ShapeDtypeStruct((n_tiles,), i32), jax.ShapeDtypeStruct((), i32))
+    if residuals:  # the projection, so that the backward does not run it again
+        shapes += (jax.ShapeDtypeStruct((n, _REC), f32), jax.ShapeDtypeStruct((n,), f32))
+    if _FFI:
+        return jax.ffi.ffi_call(_FFI_TARGETS["fwd"], shapes, vmap_method="sequential")(
+            *arrays, w2c, intr, *_ffi_consts(width, height, capacity))
+    fn = functools.partial(render_fwd_host, width=width, height=height, capacity=capacity, residuals=residuals)
+    return jax.pure_callback(fn, shapes, *arrays, w2c, intr, vmap_method="sequential")
+
+
+def _ffi_consts(width, height, capacity):
+    """The thresholds and sizes the FFI handlers take as operands (raster.c, rj_ffi_*)."""
+    return (jnp.array([_NEAR, _DIL, _AMAX, _AMIN, _TMIN], jnp.float32),
+            jnp.array([width, height, capacity], jnp.int32))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10))
+def _render(means, log_scales, quats, logits, colors, features, w2c, intr, width, height, capacity):
+    out = _render_fwd_call((means, log_scales, quats, logits, colors, features), w2c, intr, width, height, capacity)
+    return out[:4] + (out[7],)
+
+
+def _render_vjp_fwd(means, log_scales, quats, logits, colors, features, w2c, intr, width, height, capacity):
+    arrays = (means, log_scales, quats, logits, colors, features)
+    color, depth, feat, t, ids, start, count, total, rec, depths = _render_fwd_call(
+        arrays, w2c, intr, width, height, capacity, residuals=True)
+    return (color, depth, feat, t, total), (arrays, w2c, intr, (ids, start, count), (color, depth, feat, t),
+                                            (rec, depths))
+
+
+def _render_vjp_bwd(width, height, capacity, res, cts):
+    arrays, w2c, intr, bins, outs, proj = res
+    g_color, g_depth, g_feat, g_t, _ = cts
+    shapes = tuple(jax.ShapeDtypeStruct(a.shape, jnp.float32) for a in arrays + (w2c, intr))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    cts = (f32(g_color), f32(g_depth), f32(g_feat), f32(g_t))
+    if _FFI:
+        return jax.ffi.ffi_call(_FFI_TARGETS["bwd"], shapes, vmap_method="sequential")(
+            *arrays, w2c, intr, *_ffi_consts(width, height, capacity), *bins, *outs, *cts, *proj)
+    fn = functools.partial(render_bwd_host, width=width, height=height, capacity=capacity)
+    return jax.pure_callback(fn, shapes, *arrays, w2c, intr, *bins, *outs, *cts, *proj, vmap_method="sequential")
+
+
+_render.defvjp(_render_vjp_fwd, _render_vjp_bwd)
+
+
+def render_native(gaussians, world_to_camera, camera, capacity: int):
+    """The whole render in C (CPU only, float32): projection and footprint (as
+    ``project.project`` / ``footprint_extent``), binning (as ``bin_native``) and compositing (as
+    ``composite_native``) in one host call, and their backward (the compositing's and the
+    projection's chain rule) in one more, behind one ``jax.custom_vjp``.
+
+    Returns color (H, W, 3) without background, depth (H, W), features (H, W, d), the final
+    transmittance (H, W) and the required capacity; differentiable with respect to every
+    Gaussian field, the pose and the intrinsics (fx, fy, cx, cy).
+    """
+    if not render_native_applies(gaussians, world_to_camera, camera):
+        raise ValueError("render_native needs the native library, a non-empty map and float32 inputs")
+    arrays = tuple(getattr(gaussians, f) for f in _FIELDS)
+    return _render(*arrays, world_to_camera, _intrinsics(camera), camera.width, camera.height, int(capacity))
+
+
+def count_native(gaussians, world_to_camera, camera):
+    """``required_capacity`` by the projection of ``render_native`` (CPU only): the same boxes."""
+    if not render_native_applies(gaussians, world_to_camera, camera):
+        raise ValueError("count_native needs the native library, a non-empty map and float32 inputs")
+    g = jax.lax.stop_gradient((gaussians.means, gaussians.log_scales, gaussians.quats, gaussians.opacity_logits,
+                               world_to_camera, _intrinsics(camera)))
+    shape = jax.ShapeDtypeStruct((), jnp.int32)
+    if _FFI:
+        return jax.ffi.ffi_call(_FFI_TARGETS["count"], shape, vmap_method="sequential")(
+            *g, *_ffi_consts(camera.width, camera.height, 0))
+    fn = functools.partial(count_host, width=camera.width, height=camera.height)
+    return jax.pure_callback(fn, shape, *g, vmap_method="sequential")

@@ -281,7 +281,8 @@ def test_native_binning_ties_and_special_depths():
 
 @needs_native
 def test_native_binning_thread_count_and_render_path(monkeypatch):
-    """Same lists on 1, 2 and 3 threads (the per-thread counting sort), and render uses it."""
+    """Same lists on 1, 2 and 3 threads (the per-thread counting sort), and render uses it (inside
+    the fused native render on the CPU, which runs the same C binning)."""
     from rosejax.raster.rasterize import bin_reference
 
     r = np.random.default_rng(4)
@@ -298,8 +299,13 @@ def test_native_binning_thread_count_and_render_path(monkeypatch):
             out = native.bin_host(x0, y0, wd, ht, depths, ntx=ntx, n_tiles=ntx * nty, capacity=cap, threads=threads)
             for x, y in zip(out, ref):
                 np.testing.assert_array_equal(x, y, err_msg=f"threads {threads}, capacity {cap}")
+    g, cam = random_gaussians(12, seed=11, d=2), small_camera(20, 13)
+    if native.uses_ffi():  # an XLA custom call: look for it in the compiled program
+        text = jax.jit(lambda g: render(g, tilted_pose(), cam, capacity=1024, check=False).color).lower(g).as_text()
+        assert "rosejax_render_fwd" in text
+        return
     calls = []
-    real = native.bin_host
-    monkeypatch.setattr(native, "bin_host", lambda *a, **k: calls.append(1) or real(*a, **k))
-    render(random_gaussians(12, seed=11, d=2), tilted_pose(), small_camera(20, 13), check=False)
+    real = native.render_fwd_host
+    monkeypatch.setattr(native, "render_fwd_host", lambda *a, **k: calls.append(1) or real(*a, **k))
+    render(g, tilted_pose(), cam, check=False)
     assert calls

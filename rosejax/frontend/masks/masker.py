@@ -23,6 +23,7 @@ from rosejax.frontend.masks.evidence import frame_evidence, map_agrees, referenc
 from rosejax.frontend.masks.maskops import dilate_disc
 from rosejax.frontend.masks.objects import segment_evidence, whole_objects, with_people
 from rosejax.frontend.masks.references import KeyframeView, WindowFrame, choose_references, keyframe_view
+from rosejax.frontend.masks.store import MaskStore
 from rosejax.frontend.masks.tracks import TrackState, carry_track, smoothed_lab, update_track
 
 
@@ -40,8 +41,8 @@ class MaskerState:
     track: TrackState = dataclasses.field(default_factory=TrackState)
     #: the stored flows, Lab images and map agreement of the backfill, and its regrowth
     backfill: BackfillHistory = dataclasses.field(default_factory=BackfillHistory)
-    #: frame -> its mask (the backfill extends earlier ones)
-    masks: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: frame -> its mask (the backfill extends earlier ones), held packed (a long clip has many)
+    masks: MaskStore = dataclasses.field(default_factory=MaskStore)
 
 
 @dataclasses.dataclass
