@@ -4,11 +4,10 @@ the map's surface is off a new depth."""
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
 from rosejax.core.types import Gaussians
-from rosejax.geometry.warp import backproject
 
 #: seeded Gaussians start with this opacity logit (sigmoid(2) = 0.88)
 SEED_OPACITY_LOGIT: float = 2.0
@@ -30,15 +29,19 @@ def seed_from_depth(rgb, depth, invalid, c2w, K, stride: int, feature_dim: int =
         v, u = np.mgrid[stride // 2 : img.shape[0] : stride, stride // 2 : img.shape[1] : stride]
         keep = ~bad[v, u] & (dep[v, u] > 0) & np.isfinite(dep[v, u])
         u, v = u[keep], v[keep]
-        z = dep[v, u]
-        cam = np.asarray(backproject(np.stack([u, v], -1).astype(np.float32), z, K))
+        z = dep[v, u].astype(np.float64)
+        # numpy, not the JAX backproject: eager JAX compiles once per point count, and a long
+        # clip's reseed has a new count per keyframe (a compile cache that grows with the clip)
+        y = (v - K[1, 2]) / K[1, 1]
+        cam = np.stack([(u - K[0, 2] - K[0, 1] * y) / K[0, 0] * z, y * z, z], -1)
         pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
         cols.append(img[v, u] / 255.0)
         sizes.append(z / K[0, 0] * stride * SEED_SIZE_FACTOR)
         feats.append(np.zeros((len(z), feature_dim)) if features is None else features[i][v, u])
     pts, cols, sizes, feats = map(np.concatenate, (pts, cols, sizes, feats))
     n = len(pts)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    # cast on the host and device_put: jnp.asarray compiles a copy (or a convert) per new shape
+    f32 = lambda a: jax.device_put(np.asarray(a, np.float32))  # noqa: E731
     return Gaussians(
         means=f32(pts),
         log_scales=f32(np.repeat(np.log(sizes)[:, None], 3, 1)),

@@ -24,6 +24,13 @@ def map_view(pool: GaussianPool, w2c, camera: Camera, capacity: int):
     return jnp.where(seen, d, 0.0), jnp.where(seen[..., None], jnp.clip(out.color, 0, 1) * 255, 0.0), out.overflow
 
 
+@functools.partial(jax.jit, static_argnames=("capacity",))
+def pool_render(pool: GaussianPool, w2c, camera: Camera, capacity: int):
+    """The pool's full render at w2c. The pool is an argument: a jit of a closure over it would
+    bake the Gaussians into the executable as constants (a slow constant fold, a large program)."""
+    return render_with_capacity(pool.renderable(w2c, camera), w2c, camera, capacity=capacity)
+
+
 def mask_camera(camera: Camera, mcfg: MaskConfig) -> Camera:
     """The camera at masks.map_scale of the working size: the map view the masks test against."""
     s = float(mcfg.map_scale)

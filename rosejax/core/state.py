@@ -116,9 +116,11 @@ def add_gaussians(pool: GaussianPool, new: Gaussians, anchor: int = -1) -> Gauss
         return pool
     n_active = int(jnp.sum(pool.active))
     pool = grow(pool, n_active + n_new)
-    # pad `new` to a power of two so that insertion compiles for few distinct shapes
+    # pad `new` to a power of two so that insertion compiles for few distinct shapes; on the host
+    # and device_put, since an eager jnp.concatenate (or jnp.asarray) compiles once per n_new
     pad = 1 << (n_new - 1).bit_length()
-    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.zeros((pad - n_new,) + x.shape[1:], x.dtype)]), new)
+    padded = jax.tree_util.tree_map(
+        lambda x: jax.device_put(np.concatenate([np.asarray(x), np.zeros((pad - n_new,) + x.shape[1:], x.dtype)])), new)
     return insert_gaussians(pool, padded, jnp.int32(n_new), jnp.int32(anchor))
 
 

@@ -132,8 +132,11 @@ def fit_fundamental(pts0: np.ndarray, pts1: np.ndarray, *, method: int = DEFAULT
     # OpenCV's RANSAC draws from its global RNG: seed it so that F (and every mask derived from
     # it) is reproducible run to run
     cv2.setRNGSeed(seed)
-    F, mask = cv2.findFundamentalMat(pts0.astype(np.float64), pts1.astype(np.float64), method,
-                                     threshold, confidence, max_iters)
+    try:
+        F, mask = cv2.findFundamentalMat(pts0.astype(np.float64), pts1.astype(np.float64), method,
+                                         threshold, confidence, max_iters)
+    except cv2.error:  # USAC asserts (`!model.empty()`) on some degenerate sets instead of returning None
+        F = None
     if F is None or F.shape != (3, 3):
         raise InputError("fundamental matrix: RANSAC found no model (no camera motion, or too "
                          "few consistent correspondences)")

@@ -22,6 +22,7 @@ from rosejax.frontend import depth as frontend
 from rosejax.pipeline.context import Context
 from rosejax.pipeline.online import apply_mask_edits, encoded_features, step_params_at
 from rosejax.pipeline.records import RunState, invert
+from rosejax.pipeline.segments import segmented_adjustment
 
 
 def move_anchored(pool: GaussianPool, frame_ids, T_world: np.ndarray) -> GaussianPool:
@@ -82,7 +83,8 @@ def bundle_adjust(ctx: Context, s: RunState) -> RunState:
         return s
     with ctx.log.stage("ba"):
         try:
-            w2c_kf, K_ba, rms, n_obs, structure, stars = keyframe_adjustment(ctx, s)
+            # each map segment alone (split at relocalisations across a view change the flow cannot bridge)
+            w2c_kf, K_ba, rms, n_obs, structure, stars = segmented_adjustment(ctx, s, keyframe_adjustment)
             kf_ba = {k: invert(T) for k, T in zip(keyframes, w2c_kf)}
             ba_c2w = dict(kf_ba)
             ba_c2w.update(fill_frames(structure, s.front.extra_views, s.poses.rel, kf_ba, K_ba, ctx.size[0]))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -13,7 +12,8 @@ from rosejax.core.types import Camera
 from rosejax.io import Sequence, Trajectory
 from rosejax.pipeline.context import Context
 from rosejax.pipeline.records import RunState, invert
-from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+from rosejax.backend.views import pool_render
+from rosejax.raster import capacity_for, required_capacity
 
 
 @dataclass
@@ -78,10 +78,9 @@ def keyframe_renders(s: RunState) -> tuple[np.ndarray, list[np.ndarray]]:
     cam, pool = s.camera, s.pool
     poses = [jnp.asarray(invert(c), jnp.float32) for c in s.kf_c2w()]
     cap = capacity_for(max(int(required_capacity(pool.renderable(T, cam), T, cam)) for T in poses))
-    rend = jax.jit(lambda T: render_with_capacity(pool.renderable(T, cam), T, cam, capacity=cap))
     depths, feats = [], []
     for T in poses:
-        o = rend(T)
+        o = pool_render(pool, T, cam, cap)
         a = np.asarray(o.alpha)
         depths.append(np.where(a > 0.5, np.asarray(o.depth) / np.maximum(a, 1e-6), 0.0))
         if s.semantic is not None:

@@ -24,6 +24,37 @@ from rosejax.pipeline.records import KeyframeStore, RunState, invert
 
 #: a segment with fewer keyframes than this keeps its online poses (a bundle adjustment needs 3)
 MIN_SEGMENT_KEYFRAMES: int = 3
+#: a segment is brought to the map's scale only on at least this many of its first keyframe's
+#: adjusted points with the map's depth too (fewer: it keeps the adjusted scale). Small, since the
+#: relocalised keyframe holds the map's depth only where the render agrees (TUM teddy cut: 2 % of
+#: the pixels, 13 of the star's 400 points); a median of 10 still stands 4 outliers
+MIN_SCALE_POINTS: int = 10
+
+
+def scale_to_map(map_depth: np.ndarray, structure: list, frame: int) -> tuple[float, int] | None:
+    """The factor that brings a segment's adjusted depths at its first keyframe ``frame`` to the
+    map's depth there (``map_depth`` (H, W), 0: none): the median ratio over the keyframe's grid
+    points that have both. -> (factor, points), or None with fewer than MIN_SCALE_POINTS.
+
+    Why: a segment's adjustment holds its gauge where the online tracking put it, and after a
+    relocalisation across a view change the tracking resumes on the little of the map's depth that
+    agrees with the frame (TUM teddy cut at 80-119: 2 % of the pixels, within 0.2 % of the true
+    depth) and then drifts in scale (to 0.5x by 40 frames on). The adjustment makes the segment
+    consistent in itself (0.6 cm ATE alone) but keeps that drifted scale; the map's depth at the
+    relocalised keyframe is the one measurement of the map's scale the segment has."""
+    for ref, pts, z, good in structure:
+        if ref != frame:
+            continue
+        h, w = map_depth.shape
+        u, v = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(len(pts))
+        d[inside] = map_depth[v[inside], u[inside]]
+        both = good & inside & (d > 0) & (z > 0)
+        if both.sum() < MIN_SCALE_POINTS:
+            return None
+        return float(np.median(d[both] / z[both])), int(both.sum())
+    return None
 
 
 def map_segments(s: RunState) -> list[list[int]]:
@@ -69,6 +100,15 @@ def segmented_adjustment(ctx, s: RunState, adjust):
         except InputError as err:
             ctx.log(f"warning: bundle adjustment of the map segment {frames[0]}-{frames[-1]} skipped: {err}")
             continue
+        if seg is not segments[0]:  # it starts at a relocalised keyframe: bring it to the map's scale
+            scaled = scale_to_map(s.keyframes.array(frames[0], "depth"), st, frames[0])
+            if scaled is not None:
+                f, n_pts = scaled
+                w2c_seg = w2c_seg.copy()
+                w2c_seg[:, :3, 3] *= f  # about its first keyframe's camera, the origin here
+                st = [(ref, pts, z * f, good) for ref, pts, z, good in st]
+                ctx.log(f"bundle adjustment: the map segment of keyframes {frames[0]}-{frames[-1]} scaled by {f:.3f} "
+                        f"to the map's depth at keyframe {frames[0]} ({n_pts} points)")
         w2c[seg] = w2c_seg @ invert(C0)
         K = K_seg if seg is segments[0] else K
         sq, n_obs = sq + rms ** 2 * n, n_obs + n

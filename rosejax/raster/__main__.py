@@ -40,12 +40,12 @@ def _parse_size(text: str | None):
 
 
 def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=print) -> int:
-    import jax
     import jax.numpy as jnp
 
     from rosejax.io import read_calibration, read_tum_trajectory
     from rosejax.io.ply import read_gaussians_ply
-    from rosejax.raster import capacity_for, render_with_capacity, required_capacity
+    from rosejax.backend.views import pool_render
+    from rosejax.raster import capacity_for, required_capacity
     from rosejax.core.state import GaussianPool
 
     run_dir = Path(run_dir)
@@ -69,7 +69,6 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
     with atomic_directory(out) as tmp:
         (tmp / "depth").mkdir()
         cap = None
-        fn = None
         for row in rows:
             idx, stem = row.index, row.stem
             if not 0 <= idx < len(traj):
@@ -79,8 +78,7 @@ def render_run(run_dir: Path, out: Path, frames: str = "all", size=None, log=pri
             need = int(required_capacity(gv, T, camera))
             if cap is None or need > cap:
                 cap = capacity_for(need)
-                fn = jax.jit(lambda T, cap=cap: render_with_capacity(pool.renderable(T, camera), T, camera, capacity=cap))
-            o = fn(T)
+            o = pool_render(pool, T, camera, cap)
             color = np.clip(np.asarray(o.color), 0.0, 1.0)
             alpha = np.asarray(o.alpha)
             depth = np.where(alpha > MIN_ALPHA, np.asarray(o.depth) / np.maximum(alpha, 1e-6), 0.0)

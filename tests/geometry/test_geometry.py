@@ -445,3 +445,17 @@ def test_focal_and_pose_on_tum_teddy():
 #: +-5 % (frames 30/50/70: +3.8 / -1.6 / +0.5 %); 100 frames at 640x480 reach ~1 %.
 REAL_FIRST, REAL_SPAN, REAL_STRIDE, REAL_GAPS = 10, 24, 4, (4, 8, 16)
 REAL_FOCAL_TOL = 0.08
+
+
+def test_fit_fundamental_turns_an_opencv_assertion_into_an_input_error(monkeypatch):
+    """USAC can assert (cv2.error `!model.empty()`) on a degenerate point set, seen in the bundle
+    adjustment of a 160x120 clip: it must be the same InputError as "no model" (a failed pair)."""
+
+    def asserting(*_a, **_k):
+        raise cv2.error("OpenCV(5.1.0) usac: error: (-215:Assertion failed) !model.empty()")
+
+    rng = np.random.default_rng(0)
+    p = rng.random((64, 2)) * 100
+    monkeypatch.setattr(epipolar.cv2, "findFundamentalMat", asserting)
+    with pytest.raises(InputError, match="no model"):
+        epipolar.fit_fundamental(p, p + 1.0)

@@ -89,3 +89,53 @@ def test_a_segment_away_from_the_origin_is_adjusted_about_its_first_keyframe():
     w2c, *_ = segmented_adjustment(ctx, s, adjust)
     assert len(seen) == 2 and all(np.allclose(c, np.eye(4), atol=1e-9) for c in seen)
     np.testing.assert_allclose(np.stack([np.linalg.inv(T) for T in w2c]), c2w[kfs], atol=1e-9)
+
+
+def test_a_segment_after_a_relocalisation_is_brought_to_the_maps_scale():
+    """The adjustment of the segment after an ORB relocalisation keeps the drifted online scale;
+    its first keyframe holds the map's depth (where the render agreed): the segment's poses and
+    depths are scaled about that keyframe to match it, the first segment is left as it is."""
+    kfs = [0, 4, 8, 12, 16, 20]
+    s = _state(kfs, [{"frame": 12, "keyframe": 8, "via": "orb"}])
+    map_depth = np.zeros((24, 32), np.float32)
+    map_depth[4:20, 4:28] = 2.0  # the map's depth at keyframe 12 (metres), 0: none
+    store = KeyframeStore(tuple(Keyframe(k, np.zeros((24, 32, 3), np.float32), map_depth if k == 12 else map_depth * 0,
+                                         map_depth * 0, map_depth * 0 + 1) for k in kfs))
+    c2w = np.tile(np.eye(4), (30, 1, 1))
+    c2w[:, 0, 3] = np.arange(30) * 0.1
+    s = dataclasses.replace(s, keyframes=store, poses=dataclasses.replace(s.poses, c2w=c2w),
+                            camera=type("C", (), {"K": np.eye(3)})())
+    v, u = np.mgrid[2:24:4, 2:32:4]
+    pts = np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)
+
+    def adjust(ctx, sub):  # the segment after the cut comes back at half the map's scale
+        first = sub.keyframes.frames[0]
+        w2c = np.stack([np.linalg.inv(c) for c in sub.kf_c2w()])
+        half = 0.5 if first == 12 else 1.0
+        w2c[:, :3, 3] *= half
+        z = np.full(len(pts), 2.0 * half)
+        return w2c, np.eye(3), 0.5, 10, [(first, pts, z, np.ones(len(pts), bool))], []
+
+    log = []
+    ctx = type("Ctx", (), {"log": staticmethod(log.append)})()
+    w2c, K, rms, n_obs, structure, stars = segmented_adjustment(ctx, s, adjust)
+    np.testing.assert_allclose(np.stack([np.linalg.inv(T) for T in w2c]), c2w[kfs], atol=1e-9)
+    z12 = [z for ref, _, z, _ in structure if ref == 12][0]
+    np.testing.assert_allclose(z12, 2.0)
+    assert any("scaled by 2.000" in line for line in log), log
+
+
+def test_scale_to_map_needs_enough_points():
+    from rosejax.pipeline.segments import MIN_SCALE_POINTS, scale_to_map
+
+    n = MIN_SCALE_POINTS - 1
+    depth = np.zeros((10, 10), np.float32)
+    depth[0, :n] = 3.0  # one point too few with the map's depth
+    pts = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0)), -1).reshape(-1, 2)
+    st = [(5, pts, np.full(100, 1.5), np.ones(100, bool))]
+    assert n < 10 and scale_to_map(depth, st, 5) is None
+    pts = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0)), -1).reshape(-1, 2)
+    depth[:] = 3.0
+    f, n = scale_to_map(depth, [(5, pts, np.full(100, 1.5), np.ones(100, bool))], 5)
+    assert n == 100 and f == 2.0
+    assert scale_to_map(depth, [(4, pts, np.full(100, 1.5), np.ones(100, bool))], 5) is None

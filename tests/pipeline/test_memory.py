@@ -247,3 +247,40 @@ def test_refine_views_rejects_a_negative_budget():
                           view_rgb=lambda t: None)
     with pytest.raises(InputError, match="refine.max_view_mib"):
         refine_views(ctx, SimpleNamespace(keyframes=KeyframeStore(), poses=Poses.empty(2), masks=MaskStore()))
+
+
+@pytest.mark.compiled
+def test_reseed_and_insertion_compile_once_for_many_point_counts():
+    """A long clip's reseed seeds a different number of Gaussians per keyframe: seeding and
+    inserting them must not compile anew for each count (a compile cache that grows with the
+    clip was the peak memory of a 1,500-frame run)."""
+    import jax
+    import jax.monitoring
+
+    from rosejax.backend.reseed import seed_from_depth
+    from rosejax.core.state import add_gaussians, empty_pool
+
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, *_a, **_k: compiles.append(name) if name == "/jax/core/compile/backend_compile_duration" else None)
+    rng = np.random.default_rng(0)
+    K = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    pool = empty_pool(4096, 1)
+
+    def seed_and_add(pool, n_invalid):
+        rgb = rng.integers(0, 256, (1, H, W, 3), dtype=np.uint8)
+        depth = rng.random((1, H, W), dtype=np.float32) + 1.0
+        invalid = np.zeros((1, H, W), bool)
+        invalid.reshape(-1)[:n_invalid] = True
+        g = seed_from_depth(rgb, depth, invalid, np.eye(4)[None], K, 1)
+        assert g.count == H * W - n_invalid
+        np.testing.assert_allclose(np.asarray(g.means)[:, 2], depth.reshape(-1)[n_invalid:], rtol=1e-6)
+        return add_gaussians(pool, g, anchor=0)
+
+    for n_invalid in (70, 75):  # warm: the insertion of a 128-row pad (into a fresh, then a jitted pool)
+        pool = seed_and_add(pool, n_invalid)
+    before = len(compiles)
+    for n_invalid in (65, 66, 67, 71, 80, 90):  # 102-127 points: one pad size
+        pool = seed_and_add(pool, n_invalid)
+    assert len(compiles) == before, compiles[before:]
+    assert int(np.asarray(pool.active).sum()) == 8 * H * W - sum((70, 75, 65, 66, 67, 71, 80, 90))
