@@ -38,6 +38,32 @@ def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:
     return out
 
 
+@jax.jit
+def on_static_surface(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float[Array, "3 3"],
+                      depth: Float[Array, "H W"], static: Bool[Array, "H W"], margin) -> Bool[Array, " M"]:
+    """Gaussians that a view saw as static surface: the centre projects onto a static pixel with
+    an observed depth d > 0 (``depth`` (H, W), 0: none) and lies within the carving margin of it,
+    (1 - margin) d <= z <= d / (1 - margin): neither in the free space in front nor hidden behind."""
+    u, v, z, inside = centre_pixels(means, w2c, K, depth.shape)
+    d = depth[v, u]
+    return inside & static[v, u] & (d > 0) & (z >= (1.0 - margin) * d) & ((1.0 - margin) * z <= d)
+
+
+def on_static_surface_reference(means, w2c, K, depth, static, margin) -> np.ndarray:
+    """Slow per-Gaussian reference of :func:`on_static_surface` (numpy, float64)."""
+    out = np.zeros(len(means), bool)
+    T = np.asarray(w2c, np.float64)
+    for i, m in enumerate(np.asarray(means, np.float64)):
+        x, y, z = T[:3, :3] @ m + T[:3, 3]
+        if z <= 1e-6:
+            continue
+        u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))
+        if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
+            d = depth[v, u]
+            out[i] = bool(static[v, u]) and d > 0 and (1.0 - margin) * d <= z <= d / (1.0 - margin)
+    return out
+
+
 def carving_depth(depth: np.ndarray, confidence: np.ndarray, min_confidence: float, edge_px: int) -> np.ndarray:
     """The depth a view may carve with (H, W; 0: none): its confident pixels, each replaced by the
     least depth within ``edge_px`` (0 spreads too). At a depth edge the Gaussians of the nearer

@@ -242,8 +242,10 @@ def mask_round(ctx: Context, s: RunState, r: int) -> RunState:
                                ctx.person)
         n_before = int(jnp.sum(s.pool.active))
         kf_new = {k: new[k] for k in s.keyframes.frames if k in new}
-        s = apply_mask_edits(ctx, s, kf_new, mask_confidence=True, poses=s.poses.c2w, log=False)
+        keep = seen_static_elsewhere(ctx, s, new)
+        s = apply_mask_edits(ctx, s, kf_new, mask_confidence=True, poses=s.poses.c2w, log=False, keep=keep)
         removed = n_before - int(jnp.sum(s.pool.active))
+        kept = spared(s, kf_new, keep)
         s = dataclasses.replace(s, masks={**s.masks, **new})
     t1 = time.perf_counter()
     last = r == rounds - 1
@@ -252,9 +254,48 @@ def mask_round(ctx: Context, s: RunState, r: int) -> RunState:
         s = refine(ctx, s, iters, r + 1, reset=last, final=last)
     ctx.log(f"mask round {r + 1}/{rounds}: {len(new)} frames re-masked against the refined map "
             f"(mean dynamic {np.mean([m.mean() for m in new.values()]):.1%}), {removed} Gaussians seeded inside "
-            f"the new masks removed, {iters} refinement iterations "
+            f"the new masks removed ({kept} kept: another keyframe saw them as static surface), {iters} refinement "
+            "iterations "
             f"({t1 - t0:.1f} + {time.perf_counter() - t1:.1f} s)")
     return s
+
+
+def seen_static_elsewhere(ctx: Context, s: RunState, masks: dict):
+    """(capacity,) bool: the Gaussians that some keyframe other than the one that seeded them saw
+    as static surface (:func:`carving.on_static_surface`, within mapping.carve of its confident
+    pseudo-depth, on a pixel static by ``masks``, the round's new masks, else its own). A round
+    removes a keyframe's Gaussians inside its new mask only when no other view vouches for them:
+    a mover's remnant lies off every other keyframe's surface (the mover was elsewhere then), a
+    static surface that one round's mask falsely covers is seen by the others; removing it would
+    leave a hole that the next round's test against the map fires on again."""
+    from rosejax.backend.carving import on_static_surface
+
+    pool, store = s.pool, s.keyframes
+    K = jnp.asarray(np.asarray(s.camera.K, np.float64), jnp.float32)
+    margin, min_conf = float(ctx.cfg["mapping"]["carve"]), float(ctx.cfg["mapping"]["seed_min_confidence"])
+    keep = jnp.zeros(pool.capacity, bool)
+    if margin <= 0:
+        return keep
+    for j in store.frames:
+        depth = np.where(store.array(j, "confidence") >= min_conf, store.array(j, "depth"), 0.0).astype(np.float32)
+        static = ~masks[j] if j in masks else store.array(j, "static") > 0.5
+        seen = on_static_surface(pool.gaussians.means, jnp.asarray(invert(s.poses.c2w[j]), jnp.float32), K,
+                                 jnp.asarray(depth), jnp.asarray(static), margin)
+        keep = keep | (seen & (pool.anchor != j))
+    return keep
+
+
+def spared(s: RunState, masks: dict, keep) -> int:
+    """How many active Gaussians that a keyframe seeded inside its mask in ``masks`` are in ``keep``."""
+    from rosejax.frontend.masks.backfill import anchored_in_mask
+
+    K = jnp.asarray(np.asarray(s.camera.K, np.float64), jnp.float32)
+    g, n = s.pool.gaussians, 0
+    for f, m in masks.items():
+        sel = anchored_in_mask(g.means, s.pool.anchor, jnp.int32(f), jnp.asarray(invert(s.poses.c2w[f]), jnp.float32), K,
+                               jnp.asarray(m))
+        n += int(jnp.sum(sel & keep & s.pool.active))
+    return n
 
 
 def round_veto(ctx: Context, r: int) -> bool:

@@ -274,11 +274,11 @@ def motion_mask(ctx: Context, s: RunState, t: int, rgb: np.ndarray, w2c_guess) -
 
 
 def apply_mask_edits(ctx: Context, s: RunState, changed: dict, *, mask_confidence: bool, poses,
-                     camera: Camera | None = None, log: bool = True) -> RunState:
+                     camera: Camera | None = None, log: bool = True, keep=None) -> RunState:
     """New masks for earlier frames (``changed``: frame -> (H, W) bool dynamic), applied wherever a
     frame's mask lives: a keyframe's static mask (and, ``mask_confidence``, its pseudo-depth
-    confidence), the Gaussians it seeded inside the new mask (removed; ``poses[f]`` is frame f's
-    camera-to-world), the step's keyframe ring."""
+    confidence), the Gaussians it seeded inside the new mask (removed, but for those in ``keep``
+    (capacity,) bool; ``poses[f]`` is frame f's camera-to-world), the step's keyframe ring."""
     K = jnp.asarray(np.asarray((camera or s.camera).K), jnp.float32)
     store, pool, removed = s.keyframes, s.pool, 0
     active = pool.active
@@ -288,6 +288,8 @@ def apply_mask_edits(ctx: Context, s: RunState, changed: dict, *, mask_confidenc
         store = store.with_static(f, (~changed[f]).astype(np.float32), mask_confidence=mask_confidence)
         sel = anchored_in_mask(pool.gaussians.means, pool.anchor, jnp.int32(f), jnp.asarray(invert(poses[f]), jnp.float32),
                                K, jnp.asarray(changed[f]))
+        if keep is not None:
+            sel = sel & ~keep
         removed += int(jnp.sum(sel & active))
         active = active & ~sel
     pool = pool.with_active(active)

@@ -214,6 +214,38 @@ def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
     np.testing.assert_array_equal(fast, slow)
 
 
+def test_on_static_surface_is_what_a_view_saw_as_static_surface_and_matches_its_reference():
+    """The rounds keep a keyframe's Gaussians that another view saw as static surface: on its
+    observed depth within the carving margin, on a static pixel; not in front, not hidden behind."""
+    from rosejax.backend.carving import on_static_surface, on_static_surface_reference
+
+    h, w = 24, 32
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    depth = np.full((h, w), 4.0, np.float32)
+    depth[:, :8] = 0.0
+    static = np.ones((h, w), bool)
+    static[:, 24:] = False  # a mover's mask on the right
+    w2c = np.eye(4)
+    # (pixel, camera depth) -> expected: on, within 30 % in front, within 30 % behind, in front by more,
+    # behind by more, no depth, masked, behind the camera
+    cases = [((16, 12), 4.0, True), ((16, 12), 3.0, True), ((16, 12), 5.5, True), ((16, 12), 2.5, False),
+             ((16, 12), 6.0, False), ((3, 12), 4.0, False), ((28, 12), 4.0, False), ((16, 12), -4.0, False)]
+    means = np.asarray([[(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z] for (u, v), z, _ in cases],
+                       np.float32)
+    args = (jnp.asarray(w2c, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(depth), jnp.asarray(static), 0.3)
+    got = np.asarray(on_static_surface(jnp.asarray(means), *args))
+    np.testing.assert_array_equal(got, [c[2] for c in cases])
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-3, -2, 0.5], [3, 2, 8], size=(3000, 3)).astype(np.float32)
+    d = np.where(rng.random((h, w)) < 0.2, 0.0, rng.uniform(1, 6, (h, w))).astype(np.float32)
+    st = rng.random((h, w)) < 0.7
+    fast = np.asarray(on_static_surface(jnp.asarray(pts), jnp.asarray(w2c, jnp.float32), jnp.asarray(K, jnp.float32),
+                                        jnp.asarray(d), jnp.asarray(st), 0.3))
+    slow = on_static_surface_reference(pts, w2c, K, d, st, 0.3)
+    assert fast.sum() > 20
+    np.testing.assert_array_equal(fast, slow)
+
+
 def test_seen_through_carves_both_ways_and_matches_its_reference():
     """Online carving: the new keyframe removes the other keyframes' Gaussians it sees through, the
     earlier keyframes remove the new keyframe's; nothing of the new keyframe's own surface goes."""
@@ -264,3 +296,49 @@ def test_carving_depth_keeps_confident_pixels_and_backs_off_at_depth_edges():
     assert np.all(out[2:13, 10:12] == 1.0)  # next to the edge the far side carves no deeper than the near side
     np.testing.assert_array_equal(out[2:13, 12:18], 4.0)
     np.testing.assert_array_equal(out[2:13, 2:9], 1.0)
+
+
+def test_a_mask_round_spares_what_another_keyframe_saw_as_static_surface():
+    """Round removal: keyframe 0's Gaussians inside its new mask go, unless keyframe 10 saw them on
+    its static surface; one that keyframe 10 sees through (in front of its surface), or sees on a
+    pixel its new mask covers, goes; a keyframe never vouches for its own Gaussians."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from rosejax.core.state import add_gaussians, empty_pool
+    from rosejax.core.types import Camera, Gaussians
+    from rosejax.pipeline.offline import seen_static_elsewhere, spared
+    from rosejax.pipeline.records import Keyframe, KeyframeStore, Poses, RunState
+
+    h, w = 24, 32
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    wall = np.full((h, w), 4.0, np.float32)
+    one = np.ones((h, w), np.float32)
+    store = KeyframeStore(tuple(Keyframe(k, np.zeros((h, w, 3), np.float32), wall, one, one) for k in (0, 10)))
+    poses = Poses.empty(11)
+    c2w = poses.c2w.copy()
+    c2w[10, 0, 3] = 0.3  # keyframe 10 a little to the right
+
+    def at(u, v, z):  # a point seen by keyframe 0 at pixel (u, v), camera depth z
+        return [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+
+    # on keyframe 0's wall seen by 10; in front of the wall; on the wall where 10's new mask is;
+    # keyframe 10's own, on its wall but outside keyframe 0's view
+    means = np.array([at(16, 12, 4.0), at(10, 12, 2.0), at(20, 6, 4.0), [2.35, 0.0, 4.0]], np.float32)
+    n = len(means)
+    g = Gaussians(means=jnp.asarray(means), log_scales=jnp.full((n, 3), -3.0), quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
+                  opacity_logits=jnp.zeros(n), colors=jnp.zeros((n, 3)), features=jnp.zeros((n, 1)))
+    part = lambda sl: jax.tree_util.tree_map(lambda x: x[sl], g)  # noqa: E731
+    pool = add_gaussians(add_gaussians(empty_pool(8, 1), part(slice(0, 3)), anchor=0), part(slice(3, n)), anchor=10)
+    slam = SimpleNamespace(pool=pool)
+    s = RunState(slam=slam, capacity=8, camera=Camera(30.0, 30.0, (w - 1) / 2, (h - 1) / 2, w, h), focal_source="calibration",
+                 depth_scale=1.0, keyframes=store, poses=dataclasses.replace(poses, c2w=c2w), front=None, masker=None)
+    ctx = SimpleNamespace(cfg={"mapping": {"carve": 0.3, "seed_min_confidence": 0.2}})
+    # Gaussian 2 (on the wall at the top) lands in keyframe 10's new mask: not vouched for
+    u10 = int(round(K[0, 0] * (means[2, 0] - 0.3) / 4.0 + K[0, 2]))
+    mask10 = np.zeros((h, w), bool)
+    mask10[4:9, u10 - 2:u10 + 3] = True
+    keep = np.asarray(seen_static_elsewhere(ctx, s, {10: mask10}))[:n]
+    np.testing.assert_array_equal(keep, [True, False, False, False])
+    mask0 = np.ones((h, w), bool)  # keyframe 0 masked whole: all three of its Gaussians are candidates
+    assert spared(s, {0: mask0}, jnp.asarray(np.r_[keep, np.zeros(8 - n, bool)])) == 1
