@@ -61,6 +61,9 @@ def validate_config(cfg: dict) -> None:
     need(cfg["run"]["checkpoint_every"] >= 0, "run.checkpoint_every", "a number of keyframes >= 0 (0: none)")
     need(isinstance(cfg["refine"]["max_views"], int) and cfg["refine"]["max_views"] >= 1,
          "refine.max_views", "an integer >= 1")
+    mib = cfg["refine"]["max_view_mib"]
+    need(isinstance(mib, (int, float)) and math.isfinite(mib) and mib >= 0, "refine.max_view_mib",
+         "MiB >= 0 (0: no limit)")
     need(cfg["init"]["calib_frames"] >= 2, "init.calib_frames", "an integer >= 2")
     need(cfg["init"]["calib_pairs"] >= 1, "init.calib_pairs", "an integer >= 1")
     for key in ("lr_rotation", "lr_translation", "lr_exposure"):

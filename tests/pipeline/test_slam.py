@@ -345,6 +345,7 @@ def test_run_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys):
                      ("refine.remask_iters=1.5", "refine.remask_iters"),
                      ("refine.final_iters=-3", "refine.final_iters"), ("refine.views=some", "refine.views"),
                      ("refine.opacity_reset=1.5", "refine.opacity_reset"), ("refine.max_views=0", "refine.max_views"),
+                     ("refine.max_view_mib=-1", "refine.max_view_mib"), ("refine.max_view_mib=nan", "refine.max_view_mib"),
                      ("refine.reseed_depth_diff=0", "refine.reseed_depth_diff"), ("refine.wide_reseed=2", "refine.wide_reseed"),
                      ("refine.final_w_depth=-1", "refine.final_w_depth"), ("refine.final_w_depth=nan", "refine.final_w_depth"),
                      ("refine.reseed_carve=1", "refine.reseed_carve"), ("refine.reseed_carve=nan", "refine.reseed_carve"),
