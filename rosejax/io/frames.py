@@ -3,8 +3,11 @@
 
 One row per frame, ``#`` lines are comments::
 
-    frames.txt     frame_index timestamp stem tracked     (every input frame; tracked 0 / 1)
-    keyframes.txt  frame_index timestamp stem             (the keyframes)
+    frames.txt     frame_index timestamp stem tracked status  (every input frame; tracked 0 / 1;
+                                                          status: tracked, relocalised, lost, unread)
+    keyframes.txt  frame_index timestamp stem                     (the keyframes)
+
+A frames.txt of an earlier version has no status column: its status is ``tracked`` or ``unread``.
 
 The one reader of both (the report's :mod:`rosejax.report.rundir`, the renderer's
 ``python -m rosejax.raster``). A missing file or a malformed row raises a one-line
@@ -30,6 +33,7 @@ class FrameRow:
     timestamp: float
     stem: str
     tracked: bool = True  # keyframes.txt has no column: True
+    status: str = "tracked"  # frames.txt's fifth column (tracked, relocalised, lost, unread)
 
 
 def read_frame_rows(path: str | os.PathLike) -> list[FrameRow]:
@@ -44,7 +48,8 @@ def read_frame_rows(path: str | os.PathLike) -> list[FrameRow]:
         parts = line.split()
         try:
             tracked = bool(int(parts[3])) if len(parts) > 3 else True
-            rows.append(FrameRow(int(parts[0]), float(parts[1]), parts[2], tracked))
+            status = parts[4] if len(parts) > 4 else ("tracked" if tracked else "unread")
+            rows.append(FrameRow(int(parts[0]), float(parts[1]), parts[2], tracked, status))
         except (ValueError, IndexError):
             raise InputError(f"{path}:{n}: expected 'frame_index timestamp stem ...', got {line[:60]!r}") from None
     return rows

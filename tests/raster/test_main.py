@@ -28,11 +28,18 @@ def test_frame_rows_of_frames_and_keyframes(run_dir):
     frames = read_frame_rows(run_dir / "frames.txt")
     assert len(frames) == N and frames[2] == FrameRow(2, pytest.approx(2 / 30.0, abs=1e-6), stem(2), True)
     assert [r.index for r in frames if not r.tracked] == [UNTRACKED]
+    assert frames[UNTRACKED].status == "unread" and frames[0].status == "tracked"  # no status column: derived
     kfs = read_frame_rows(run_dir / "keyframes.txt")  # no tracked column: tracked
     assert [r.index for r in kfs] == list(KEYFRAMES) and all(r.tracked for r in kfs)
     assert read_run_frames(run_dir, N) == frames
     run = read_run_dir(run_dir)  # the report reads the same rows
     assert run.frames == frames and run.keyframes == kfs
+
+
+def test_frame_rows_read_the_status_column(tmp_path):
+    p = tmp_path / "frames.txt"
+    p.write_text("# frame_index timestamp stem tracked status\n0 0.0 a 1 tracked\n1 0.1 b 0 lost\n2 0.2 c 1 relocalised\n")
+    assert [(r.tracked, r.status) for r in read_frame_rows(p)] == [(True, "tracked"), (False, "lost"), (True, "relocalised")]
 
 
 def test_frame_rows_errors_name_the_file(run_dir):
