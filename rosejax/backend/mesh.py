@@ -20,6 +20,9 @@ DEFAULT_TRUNCATION_VOXELS: float = 4.0
 BOUNDS_MARGIN: float = 1.5
 #: refuse volumes larger than this many voxels (about 1.2 GB of float32 state)
 MAX_VOXELS: int = 100_000_000
+#: voxels fused at a time (each through every frame): bounds the per-frame temporaries (~60 bytes
+#: a voxel) without changing the result
+CHUNK_VOXELS: int = 1 << 21
 
 
 def _backproject(depth, K, c2w, stride=4):
@@ -41,6 +44,7 @@ def tsdf_fusion(
     valid: np.ndarray | None = None,  # (T, H, W) bool: pixels allowed to fuse (e.g. static)
     truncation: float | None = None,
     max_depth: float | None = None,
+    chunk_voxels: int = CHUNK_VOXELS,
 ) -> trimesh.Trimesh:
     """Fuse depth maps into a truncated signed distance volume and extract its zero level set."""
     depths = np.asarray(depths, np.float32)
@@ -65,35 +69,43 @@ def tsdf_fusion(
     if np.prod(dims) > MAX_VOXELS:
         raise InputError(f"volume of {dims.tolist()} voxels at {voxel_size} m exceeds {MAX_VOXELS}; "
                          f"use a larger voxel_size")
-    # voxel centres, world frame, flattened (V, 3)
-    grid = np.stack(np.meshgrid(*(np.arange(n, dtype=np.float32) for n in dims), indexing="ij"), -1)
-    centres = (grid.reshape(-1, 3) * voxel_size + lo).astype(np.float32)
-    tsdf = np.ones(len(centres), np.float32)
-    weight = np.zeros(len(centres), np.float32)
-    rgb = np.zeros((len(centres), 3), np.float32) if colors is not None else None
+    n_vox = int(np.prod(dims))
+    tsdf = np.ones(n_vox, np.float32)
+    weight = np.zeros(n_vox, np.float32)
+    rgb = np.zeros((n_vox, 3), np.float32) if colors is not None else None
     h, w = dep.shape[1:]
-    for t in range(len(dep)):
-        w2c = np.linalg.inv(c2w[t])
-        cam = centres @ w2c[:3, :3].T.astype(np.float32) + w2c[:3, 3].astype(np.float32)
-        z = cam[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u = np.rint(K[0, 0] * cam[:, 0] / zs + K[0, 2]).astype(np.int64)
-        v = np.rint(K[1, 1] * cam[:, 1] / zs + K[1, 2]).astype(np.int64)
-        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx = np.nonzero(inside)[0]
-        d = dep[t][v[idx], u[idx]]
-        sdf = d - z[idx]
-        use = (d > 0) & (sdf > -trunc)  # behind the surface by more than trunc: unknown
-        idx, sdf = idx[use], sdf[use]
-        val = np.minimum(1.0, sdf / trunc)
-        wt = weight[idx]
-        tsdf[idx] = (tsdf[idx] * wt + val) / (wt + 1)
-        if rgb is not None:
-            c = np.asarray(colors[t], np.float32)
-            c = c / 255.0 if colors.dtype == np.uint8 else c
-            rgb[idx] = (rgb[idx] * wt[:, None] + c[v[idx], u[idx]]) / (wt[:, None] + 1)
-        weight[idx] = wt + 1
+    w2cs = [np.linalg.inv(p) for p in c2w]
+    # the voxels in chunks, each through every frame in order (a voxel's running average sees
+    # the frames in the same order as a whole-volume pass): the per-frame temporaries are a
+    # chunk's, not the volume's (a 30 M-voxel volume needed ~3 GB of them)
+    for start in range(0, n_vox, chunk_voxels):
+        sl = slice(start, min(start + chunk_voxels, n_vox))
+        ijk = np.stack(np.unravel_index(np.arange(sl.start, sl.stop), dims), -1).astype(np.float32)
+        centres = (ijk * voxel_size + lo).astype(np.float32)  # voxel centres, world frame (C, 3)
+        c_tsdf, c_weight = tsdf[sl], weight[sl]  # views: updated in place
+        c_rgb = rgb[sl] if rgb is not None else None
+        for t in range(len(dep)):
+            w2c = w2cs[t]
+            cam = centres @ w2c[:3, :3].T.astype(np.float32) + w2c[:3, 3].astype(np.float32)
+            z = cam[:, 2]
+            front = z > 1e-6
+            zs = np.where(front, z, 1.0)
+            u = np.rint(K[0, 0] * cam[:, 0] / zs + K[0, 2]).astype(np.int64)
+            v = np.rint(K[1, 1] * cam[:, 1] / zs + K[1, 2]).astype(np.int64)
+            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            idx = np.nonzero(inside)[0]
+            d = dep[t][v[idx], u[idx]]
+            sdf = d - z[idx]
+            use = (d > 0) & (sdf > -trunc)  # behind the surface by more than trunc: unknown
+            idx, sdf = idx[use], sdf[use]
+            val = np.minimum(1.0, sdf / trunc)
+            wt = c_weight[idx]
+            c_tsdf[idx] = (c_tsdf[idx] * wt + val) / (wt + 1)
+            if c_rgb is not None:
+                c = np.asarray(colors[t], np.float32)
+                c = c / 255.0 if colors.dtype == np.uint8 else c
+                c_rgb[idx] = (c_rgb[idx] * wt[:, None] + c[v[idx], u[idx]]) / (wt[:, None] + 1)
+            c_weight[idx] = wt + 1
     vol = tsdf.reshape(dims)
     observed = weight.reshape(dims) > 0
     if not observed.any() or vol[observed].min() > 0 or vol[observed].max() < 0:

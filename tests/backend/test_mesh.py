@@ -26,3 +26,16 @@ def test_masked_pixels_are_not_fused():
         tsdf_fusion(s.depth, s.c2w, s.K, 0.05, valid=np.zeros(s.depth.shape, bool))
     with pytest.raises(InputError, match="voxel_size"):
         tsdf_fusion(s.depth, s.c2w, s.K, 0.0)
+
+
+def test_fusion_in_voxel_chunks_is_the_same_mesh():
+    """The volume is fused a chunk of voxels at a time (bounded temporaries): any chunk size gives
+    the same mesh, bit for bit, as one chunk holding the whole volume."""
+    s = generate("static", frames=6, size=(64, 48))
+    whole = tsdf_fusion(s.depth, s.c2w, s.K, 0.06, colors=s.rgb, chunk_voxels=10**9)
+    for chunk in (1000, 4097):
+        m = tsdf_fusion(s.depth, s.c2w, s.K, 0.06, colors=s.rgb, chunk_voxels=chunk)
+        assert len(m.faces) > 100
+        np.testing.assert_array_equal(m.vertices, whole.vertices)
+        np.testing.assert_array_equal(m.faces, whole.faces)
+        np.testing.assert_array_equal(m.visual.vertex_colors, whole.visual.vertex_colors)
