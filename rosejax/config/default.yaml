@@ -138,7 +138,8 @@ mapping:                  # the keyframe mapping step (rosejax/core/step.py)
   prune_relative_size: 0.2  # ... and those larger than this times their distance to the nearest ring camera
   carve: 0.3              # online free-space carving: after each keyframe, Gaussians nearer than 0.7x a keyframe's
                           # confident static pseudo-depth (it saw through them) are removed, both ways against the
-                          # last 8 keyframes (a mover the masks missed; 0: off)
+                          # last 8 keyframes (a mover the masks missed; 0: off). The mask rounds keep a Gaussian
+                          # within this of another keyframe's static surface (0: they keep none)
 ba:                       # the final bundle adjustment of the keyframe poses
   enabled: true           # final bundle adjustment of the keyframe poses on flow tracks
   with_depth_prior: false # also in RGB-D / depth-prior mode (it ignores the depth: worse there)

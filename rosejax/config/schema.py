@@ -236,7 +236,8 @@ class MappingSettings:
                                          "camera")
     carve: float = _f(0.3, "online free-space carving: after each keyframe, Gaussians nearer than 0.7x a "
                            "keyframe's confident static pseudo-depth (it saw through them) are removed, both ways "
-                           "against the last 8 keyframes (a mover the masks missed; 0: off)")
+                           "against the last 8 keyframes (a mover the masks missed; 0: off). The mask rounds keep a "
+                           "Gaussian within this of another keyframe's static surface (0: they keep none)")
 
 
 @dataclass(frozen=True)
