@@ -24,17 +24,24 @@ def in_free_space(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: Float
     return inside & (d > 0) & (z < (1.0 - margin) * d)
 
 
-def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:
-    """Slow per-Gaussian reference of :func:`in_free_space` (numpy, float64)."""
-    out = np.zeros(len(means), bool)
+def centre_pixels_reference(means, w2c, K, size: tuple[int, int]):
+    """The slow references' loop: (i, u, v, z) for each centre in front of the view that lands
+    inside its (height, width) ``size`` (numpy, float64)."""
     T = np.asarray(w2c, np.float64)
     for i, m in enumerate(np.asarray(means, np.float64)):
         x, y, z = T[:3, :3] @ m + T[:3, 3]
         if z <= 1e-6:
             continue
         u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))
-        if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
-            out[i] = depth[v, u] > 0 and z < (1.0 - margin) * depth[v, u]
+        if 0 <= u < size[1] and 0 <= v < size[0]:
+            yield i, u, v, z
+
+
+def in_free_space_reference(means, w2c, K, depth, margin) -> np.ndarray:
+    """Slow per-Gaussian reference of :func:`in_free_space` (numpy, float64)."""
+    out = np.zeros(len(means), bool)
+    for i, u, v, z in centre_pixels_reference(means, w2c, K, depth.shape):
+        out[i] = depth[v, u] > 0 and z < (1.0 - margin) * depth[v, u]
     return out
 
 
@@ -52,15 +59,9 @@ def on_static_surface(means: Float[Array, "M 3"], w2c: Float[Array, "4 4"], K: F
 def on_static_surface_reference(means, w2c, K, depth, static, margin) -> np.ndarray:
     """Slow per-Gaussian reference of :func:`on_static_surface` (numpy, float64)."""
     out = np.zeros(len(means), bool)
-    T = np.asarray(w2c, np.float64)
-    for i, m in enumerate(np.asarray(means, np.float64)):
-        x, y, z = T[:3, :3] @ m + T[:3, 3]
-        if z <= 1e-6:
-            continue
-        u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))
-        if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
-            d = depth[v, u]
-            out[i] = bool(static[v, u]) and d > 0 and (1.0 - margin) * d <= z <= d / (1.0 - margin)
+    for i, u, v, z in centre_pixels_reference(means, w2c, K, depth.shape):
+        d = depth[v, u]
+        out[i] = bool(static[v, u]) and d > 0 and (1.0 - margin) * d <= z <= d / (1.0 - margin)
     return out
 
 

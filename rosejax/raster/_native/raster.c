@@ -1541,6 +1541,12 @@ static const char *rc_message(int rc) {
     }
 }
 
+/* A kernel's return code as the handler's result: NULL on success, else an FFI error. */
+static XLA_FFI_Error *ffi_status(const XLA_FFI_CallFrame *cf, int rc) {
+    if (!rc) return NULL;
+    return ffi_error(cf, rc == 3 ? XLA_FFI_Error_Code_RESOURCE_EXHAUSTED : XLA_FFI_Error_Code_INTERNAL, rc_message(rc));
+}
+
 EXPORT XLA_FFI_Error *rj_ffi_render_fwd(XLA_FFI_CallFrame *cf) {
     if (ffi_metadata(cf)) return NULL;
     FfiScene sc;
@@ -1564,9 +1570,7 @@ EXPORT XLA_FFI_Error *rj_ffi_render_fwd(XLA_FFI_CallFrame *cf) {
                                  (float *)r[1]->data, (float *)r[2]->data, (float *)r[3]->data, (int32_t *)r[4]->data,
                                  (int32_t *)r[5]->data, (int32_t *)r[6]->data, (int32_t *)r[7]->data,
                                  nr == 10 ? (float *)r[8]->data : NULL, nr == 10 ? (float *)r[9]->data : NULL);
-    return rc ? ffi_error(cf, rc == 3 ? XLA_FFI_Error_Code_RESOURCE_EXHAUSTED : XLA_FFI_Error_Code_INTERNAL,
-                          rc_message(rc))
-              : NULL;
+    return ffi_status(cf, rc);
 }
 
 EXPORT XLA_FFI_Error *rj_ffi_render_bwd(XLA_FFI_CallFrame *cf) {
@@ -1598,9 +1602,7 @@ EXPORT XLA_FFI_Error *rj_ffi_render_bwd(XLA_FFI_CallFrame *cf) {
                                  (float *)r[2]->data, (float *)r[3]->data, (float *)r[4]->data, (float *)r[5]->data,
                                  (float *)r[6]->data, (float *)r[7]->data);
 #undef F
-    return rc ? ffi_error(cf, rc == 3 ? XLA_FFI_Error_Code_RESOURCE_EXHAUSTED : XLA_FFI_Error_Code_INTERNAL,
-                          rc_message(rc))
-              : NULL;
+    return ffi_status(cf, rc);
 }
 
 EXPORT XLA_FFI_Error *rj_ffi_render_count(XLA_FFI_CallFrame *cf) {
