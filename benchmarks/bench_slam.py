@@ -3,7 +3,8 @@ and the final Gaussian count, on TUM teddy (../shared/data/tum_fr3_teddy) and a 
 
     python benchmarks/bench_slam.py [--seq teddy|static|PATH ...] [--set key=value ...]
 
-Medians exclude each step's first call (the compile). Prints one table row per sequence, plus
+Medians exclude each step's first call (the compile). The time budget and the wall time include
+writing the outputs (into a temporary folder). Prints one table row per sequence, plus
 the ATE when the sequence has ground truth. Numbers depend on the machine and its load.
 """
 
@@ -37,15 +38,19 @@ def bench(path: Path, overrides: list[str]) -> dict:
     cfg = load_config(None, overrides)
     d = cfg["data"]
     seq = open_sequence(path, size=tuple(d["size"]) if d["size"] else None, calibration=calibration_arg(d["calibration"]))
+    from rosejax.run import write_outputs
+
     t0 = time.perf_counter()
     r = run_slam(seq, cfg, log=lambda s: None)
+    with tempfile.TemporaryDirectory() as out:  # the outputs are part of the run's time
+        budget = write_outputs(r, cfg, Path(out) / "run", [])["time_budget"]
     wall = time.perf_counter() - t0
     row = dict(sequence=seq.name, frames=len(seq), keyframes=len(r.keyframes), wall_s=wall, s_per_frame=wall / len(seq),
                flow_ms=_median(r.frame_ms["flow"]), track_ms=_median(r.frame_ms["track"]),
                keyframe_ms=_median(r.frame_ms["keyframe"]), ba_s=r.timings["ba"], refine_s=r.timings["refine"],
                gaussians=int(np.asarray(r.pool.active).sum()),
                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, focal=float(r.camera.fx),
-               budget=r.budget)
+               budget=budget)
     if seq.has_gt:
         a = compute_ate(seq.gt_trajectory(), r.trajectory, align="sim3")
         row["ate_cm"] = float(np.sqrt(np.mean(a.errors_m**2)) * 100)

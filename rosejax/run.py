@@ -66,8 +66,10 @@ def _progress_bar(enabled: bool):
     return update, close
 
 
-def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dict | None = None) -> dict:
-    """Write every output into a temporary sibling of ``out`` and rename it into place."""
+def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dict | None = None, log=None) -> dict:
+    """Write every output into a temporary sibling of ``out`` and rename it into place. The
+    writing is timed into the run's time budget (write_mesh, write_files, write_report; the total
+    with it), whose line ``log`` gets (default: appended to ``log_lines``)."""
     from rosejax.io import Trajectory, write_tum_trajectory
     from rosejax.io.calibration import Calibration, write_calibration_json
     from rosejax.backend.mesh import tsdf_fusion
@@ -75,8 +77,23 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
     from rosejax.pipeline.outputs import frame_status, loss_metrics
     import jax
 
+    from rosejax.pipeline.context import budget_table
+
     seq = result.sequence
     out = Path(out)
+    written: dict[str, float] = {}  # the writing's seconds per part
+    t_part = time.perf_counter()
+
+    def part_done(name: str) -> None:
+        nonlocal t_part
+        now = time.perf_counter()
+        written[name] = written.get(name, 0.0) + now - t_part
+        t_part = now
+
+    def budget() -> tuple[dict, str]:
+        timings = {**result.timings, **written, "total": result.timings["total"] + sum(written.values())}
+        return budget_table(timings, len(seq), "time budget with the outputs written")
+
     with atomic_directory(out) as tmp:
         n = len(seq)
         # every input frame gets a pose: a frame that could not be read takes its predecessor's
@@ -118,6 +135,7 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
             for k, pic in zip(result.keyframes, result.semantics):
                 big = cv2.resize(pic, (nw, nh), interpolation=cv2.INTER_NEAREST)
                 cv2.imwrite(str(tmp / "semantics" / f"{seq.stems[k]}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+        part_done("write_files")
         if cfg["mesh"]["enabled"]:
             valid = result.kf_depths > 0
             med = float(np.median(result.kf_depths[valid])) if valid.any() else 1.0
@@ -134,14 +152,13 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
             else:
                 raise InputError(f"mesh: the scene is too large for a TSDF at {voxel:.3g} voxels; set mesh.enabled=false")
             mesh.export(tmp / "mesh.ply")
+            part_done("write_mesh")
         save_config(cfg, tmp / "config.yaml")
         metrics = dict(mode=result.mode, focal_source=result.focal_source, frames=n,
                        frames_tracked=int(result.frame_ok.sum()), keyframes=len(result.keyframes),
                        gaussians=int(len(idx)), tracking_failures=len(result.failures), **loss_metrics(result),
                        fx=float(cam.fx), fy=float(cam.fy), models=result.models,
-                       seconds_total=round(result.timings["total"], 2),
-                       seconds_per_frame=round(result.timings["total"] / n, 3),
-                       timings={k: round(v, 2) for k, v in result.timings.items()}, time_budget=result.budget)
+                       timings={k: round(v, 2) for k, v in result.timings.items()})
         if seq.has_gt:
             from rosejax.eval import compute_ate
 
@@ -168,15 +185,28 @@ def write_outputs(result, cfg: dict, out: Path, log_lines: list[str], extra: dic
                 mm = sequence_mask_metrics([p for p, _ in pairs], [g for _, g in pairs])
                 metrics.update({f"mask_{k}": round(mm[k], 4) for k in ("mean_iou", "mean_precision", "mean_recall")})
         metrics.update(extra or {})
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         mask_lines = ["", "# motion masks per frame: frame dynamic_fraction evidence track long_term_keyframe refs "
                       "backfilled ms"]
         mask_lines += [f"mask {d['frame']} {d['dynamic']:.4f} {d.get('evidence', 0):.4f} {d.get('track', 0):.4f} "
                        f"{d.get('long_term', -1)} {d.get('refs', 0)} {d.get('backfilled', 0)} {d['ms']:.1f}"
                        for d in result.mask_log]
-        (tmp / "log.txt").write_text("\n".join(log_lines + mask_lines) + "\n")
+
+        def finish_metrics() -> None:  # the budget so far: metrics.json, the log's last line, log.txt
+            part_done("write_files")
+            table, line = budget()
+            metrics.update(seconds_total=table["total"]["s"], seconds_per_frame=round(table["total"]["s"] / n, 3),
+                           time_budget=table)
+            (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+            (tmp / "log.txt").write_text("\n".join(log_lines + [f"{time.strftime('%H:%M:%S')} {line}"] + mask_lines)
+                                         + "\n")
+
+        finish_metrics()  # the report reads them
         from rosejax.report import finish_run  # report.html + preview/: a failure warns, never fails the run
         finish_run(tmp, result, title=out.name)
+        part_done("write_report")
+        finish_metrics()  # again, with the report's time
+        line = budget()[1]
+        (log or log_lines.append)(line)
     return metrics
 
 
@@ -213,6 +243,9 @@ def main(argv=None) -> int:
     ap.add_argument("--viz", choices=("rerun",), help="also record OUT/run.rrd for rerun's viewer "
                     "(pip install 'rosejax[viz]'; python -m rosejax.viz OUT --connect URL streams one)")
     args = ap.parse_args(argv)
+    from rosejax import heap
+
+    heap.limit_arenas()  # before JAX and onnxruntime start their threads
     if args.viz:  # before the run, not after it: a missing extra is one line, at once
         from rosejax.viz import require_rerun
 
@@ -266,7 +299,7 @@ def main(argv=None) -> int:
             finally:
                 close()
             ckpt.stop.abort_on_signal()  # while the outputs are written: a signal aborts (nothing is left)
-            metrics = write_outputs(result, cfg, out, lines)
+            metrics = write_outputs(result, cfg, out, lines, log=log)
         ckpt.remove()
     finally:
         if tmpdir is not None:

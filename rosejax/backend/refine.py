@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Shaped
 
 from rosejax.config.schema import RefineSettings
 from rosejax.core.lie import se3_exp
@@ -53,14 +53,36 @@ class RefineParams:
     w_depth: float | None = None
 
 
-class Views(eqx.Module):
-    """The refinement's views, stacked (K, ...): depth / confidence 0 where a view has no pseudo-depth."""
+#: the dtypes ``Views.compact`` stores: 8-bit colour, half-precision depth, confidence and
+#: static weight (9 bytes a pixel, not 24: the views are the refinement's largest array)
+VIEW_DTYPES: dict = {"rgb": jnp.uint8, "depth": jnp.float16, "confidence": jnp.float16, "static": jnp.float16}
 
-    rgb: Float[Array, "K H W 3"]
-    depth: Float[Array, "K H W"]
-    confidence: Float[Array, "K H W"]
-    static: Float[Array, "K H W"]
+
+def compact_view(name: str, x: np.ndarray) -> np.ndarray:
+    """One view's ``name`` image (host; rgb uint8, or float in [0, 1]) in ``VIEW_DTYPES[name]``."""
+    x = np.asarray(x)
+    if name == "rgb" and x.dtype != np.uint8:
+        x = np.clip(np.rint(x * 255.0), 0, 255)
+    return x.astype(VIEW_DTYPES[name])
+
+
+class Views(eqx.Module):
+    """The refinement's views, stacked (K, ...): depth / confidence 0 where a view has no
+    pseudo-depth. Float arrays, or :func:`compact_view`'s dtypes (uint8 colour in 0..255);
+    :meth:`at` gives view k in float32 either way."""
+
+    rgb: Shaped[Array, "K H W 3"]
+    depth: Shaped[Array, "K H W"]
+    confidence: Shaped[Array, "K H W"]
+    static: Shaped[Array, "K H W"]
     w2c: Float[Array, "K 4 4"]
+
+    def at(self, k) -> tuple[Array, Array, Array, Array]:
+        """View k in float32: (rgb (H, W, 3) in [0, 1], depth, confidence, static (H, W))."""
+        rgb = self.rgb[k]
+        rgb = rgb.astype(jnp.float32) / 255.0 if rgb.dtype == jnp.uint8 else rgb.astype(jnp.float32)
+        return rgb, self.depth[k].astype(jnp.float32), self.confidence[k].astype(jnp.float32), \
+            self.static[k].astype(jnp.float32)
 
 
 class Unknowns(eqx.Module):
@@ -79,10 +101,9 @@ def _loss(gaussians, xi, log_focal, active, camera, views: Views, k, capacity, w
     cam = camera_of(camera, log_focal)
     g = without_features(renderable(gaussians, active, w2c, cam))  # no feature term here
     out = render_with_capacity(g, w2c, cam, capacity=capacity)
-    st = views.static[k]
-    l_color = weighted_l1(out.color, views.rgb[k], st)
-    d = views.depth[k]
-    l_depth = weighted_l1(out.depth, d, st * views.confidence[k] * (d > 0))
+    rgb, d, conf, st = views.at(k)
+    l_color = weighted_l1(out.color, rgb, st)
+    l_depth = weighted_l1(out.depth, d, st * conf * (d > 0))
     return l_color + w_depth * l_depth, out.overflow
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import pickle
@@ -150,12 +149,14 @@ def write(folder: str | os.PathLike, ck: Checkpoint) -> Path:
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    try:
-        _Pickler(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(ck)
-    except (pickle.PicklingError, TypeError, AttributeError) as err:
-        raise InputError(_short(f"checkpoint: the run's state can't be saved ({err})")) from None
-    _atomic_bytes(folder / STATE_FILE, buf.getvalue())
+
+    def dump(f) -> None:  # straight into the file: an in-memory copy was the run's peak (2x the state)
+        try:
+            _Pickler(f, protocol=pickle.HIGHEST_PROTOCOL).dump(ck)
+        except (pickle.PicklingError, TypeError, AttributeError) as err:
+            raise InputError(_short(f"checkpoint: the run's state can't be saved ({err})")) from None
+
+    _atomic_write(folder / STATE_FILE, dump)
     info = dict(frame=ck.frame, stage=ck.stage, reason=ck.reason, written=time.strftime("%Y-%m-%d %H:%M:%S"),
                 **dataclasses.asdict(ck.fingerprint))
     _atomic_bytes(folder / INFO_FILE, (json.dumps(info, indent=2) + "\n").encode())
@@ -163,10 +164,16 @@ def write(folder: str | os.PathLike, ck: Checkpoint) -> Path:
 
 
 def _atomic_bytes(path: Path, data: bytes) -> None:
+    _atomic_write(path, lambda f: f.write(data))
+
+
+def _atomic_write(path: Path, write_to) -> None:
+    """``write_to(f)`` into a temporary sibling of ``path``, fsync, rename: ``path`` is the old file or
+    the whole new one (the temporary file goes on any error)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            write_to(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -89,18 +89,20 @@ class RunLog:
     def budget(self, n_frames: int) -> tuple[dict, str]:
         """The time budget: stage -> {"s", "s_per_frame"} (the stages, then "online": until the
         last frame was tracked and masked, and "total"), and its one-line summary."""
-        stages = {k: v for k, v in self.timings.items() if k not in ("online", "total") and v > 0}
-        order = sorted(stages, key=stages.get, reverse=True)
-        for k in ("online", "total"):
-            if k in self.timings:
-                order.append(k)
-        n = max(n_frames, 1)
-        table = {k: {"s": round(self.timings[k], 2), "s_per_frame": round(self.timings[k] / n, 4)} for k in order}
-        line = "time budget (s/frame): " + ", ".join(f"{k} {table[k]['s_per_frame']:.3f}" for k in order)
-        return table, line
+        return budget_table(self.timings, n_frames)
 
     def __call__(self, msg: str) -> None:
         self.log(msg)
+
+
+def budget_table(timings: dict, n_frames: int, title: str = "time budget") -> tuple[dict, str]:
+    """stage -> {"s", "s_per_frame"} of ``timings`` (seconds per stage; "online" and "total" are
+    sums of the others and come last), the stages by cost, and its one-line summary."""
+    stages = {k: v for k, v in timings.items() if k not in ("online", "total") and v > 0}
+    order = sorted(stages, key=stages.get, reverse=True) + [k for k in ("online", "total") if k in timings]
+    n = max(n_frames, 1)
+    table = {k: {"s": round(timings[k], 2), "s_per_frame": round(timings[k] / n, 4)} for k in order}
+    return table, f"{title} (s/frame): " + ", ".join(f"{k} {table[k]['s_per_frame']:.3f}" for k in order)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ between back-end stages, a stop request is honoured there, and a run resumes fro
 
 from __future__ import annotations
 
+from rosejax import heap
 from rosejax.io import Sequence
 from rosejax.pipeline import online
 from rosejax.pipeline.context import build_context
@@ -36,8 +37,11 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, ch
         for t in range(t0, ctx.n):
             n_kf = len(s.keyframes)
             s = online.process_frame(ctx, s, t)
+            added = len(s.keyframes) > n_kf
             if ck is not None:
-                ck.boundary(ctx, s, t + 1, None, keyframe_added=len(s.keyframes) > n_kf)
+                ck.boundary(ctx, s, t + 1, None, keyframe_added=added)
+            if added:  # the keyframe's mapping (and checkpoint) freed their buffers, many on XLA's threads
+                heap.trim()
         s = online.finish(ctx, s)
         done = 0
     stages = backend_stages(ctx)  # bundle_adjust, refine, mask_round_1..N, result
@@ -46,4 +50,5 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, ch
         if ck is not None:  # ("result" only renders: no periodic checkpoint before it)
             ck.boundary(ctx, s, ctx.n, k, periodic=name != "result")
         s = run_stage(ctx, name, s, *args)
+        heap.trim()
     return run_result(ctx, s)

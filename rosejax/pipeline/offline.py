@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from rosejax.backend.carving import in_free_space
 from rosejax.backend.fill import fill_frames
-from rosejax.backend.refine import Views, refine_global
+from rosejax.backend.refine import VIEW_DTYPES, Views, compact_view, refine_global
 from rosejax.backend.reseed import depth_is_off, seed_from_depth
 from rosejax.backend.rounds import remask_with_map
 from rosejax.backend.views import map_views
@@ -108,9 +109,9 @@ def bundle_adjust(ctx: Context, s: RunState) -> RunState:
     return dataclasses.replace(s.with_pool(pool), poses=poses, camera=camera)
 
 
-#: bytes a pixel of one refinement view as ``Views`` holds it: float32 rgb (12), depth, confidence
-#: and static (4 each)
-VIEW_BYTES_PER_PIXEL: int = 24
+#: bytes a pixel of one refinement view as ``Views.compact_array`` holds it: uint8 rgb (3), float16
+#: depth, confidence and static (2 each)
+VIEW_BYTES_PER_PIXEL: int = 9
 
 
 def thinned(frames: list[int], n: int) -> list[int]:
@@ -149,8 +150,9 @@ def refine_views(ctx: Context, s: RunState) -> tuple[list[int], Views]:
     """The refinement's views: the keyframes with their pseudo-depth, every other frame (refine.views:
     all) by its colour off its motion mask (a region a mover hid in every keyframe is filled from
     the frames that saw it), as many as refine.max_views and refine.max_view_mib allow. Each of
-    Views' arrays is filled on the host and moved to the device before the next one is made (the
-    host holds at most one: the images, half of the views' bytes). -> (frames, Views)."""
+    Views' arrays is filled on the host in its compact dtype (``compact_view``) and moved to the
+    device before the next one is made (the host holds at most one: the images, a third of the
+    views' bytes). -> (frames, Views)."""
     w, h = ctx.size
     r = ctx.cfg["refine"]
     max_mib = float(r["max_view_mib"])
@@ -167,16 +169,16 @@ def refine_views(ctx: Context, s: RunState) -> tuple[list[int], Views]:
         m = s.masks.get(t)
         return np.ones((h, w), np.float32) if m is None else (~m).astype(np.float32)
 
-    others = {"rgb": lambda t: ctx.view_rgb(t).astype(np.float32) / 255.0, "depth": lambda t: zeros,
+    others = {"rgb": ctx.view_rgb, "depth": lambda t: zeros,
               "confidence": lambda t: zeros, "static": other_static}
 
-    def stacked(name: str, shape: tuple):
-        out = np.empty((len(used),) + shape, np.float32)
+    def stacked(name: str, shape: tuple):  # on the host in the compact dtype, then to the device
+        out = np.empty((len(used),) + shape, np.dtype(VIEW_DTYPES[name]))
         for i, t in enumerate(used):
-            out[i] = store.array(t, name) if is_kf[t] else others[name](t)
-        return jnp.asarray(out)
+            out[i] = compact_view(name, store.array(t, name) if is_kf[t] else others[name](t))
+        return jax.device_put(out)
 
-    rgb = stacked("rgb", (h, w, 3))  # the largest first: the host copy of the others is smaller
+    rgb = stacked("rgb", (h, w, 3))
     depth, conf, static = (stacked(name, (h, w)) for name in ("depth", "confidence", "static"))
     w2c = np.stack([invert(s.poses.c2w[t]) for t in used])
     return used, Views(rgb=rgb, depth=depth, confidence=conf, static=static, w2c=jnp.asarray(w2c, jnp.float32))

@@ -286,6 +286,14 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert metrics["mask_mean_dynamic"] < 0.05
     assert "wide-baseline reseed:" in (out / "log.txt").read_text()
     assert sum(line.startswith("mask ") for line in (out / "log.txt").read_text().splitlines()) == 30
+    # the time budget holds the writing of the outputs, its stages add up to no more than the total
+    budget = metrics["time_budget"]
+    assert {"write_files", "write_mesh", "write_report", "online", "total"} <= set(budget)
+    assert budget["total"]["s"] == metrics["seconds_total"]
+    parts = sum(v["s"] for k, v in budget.items() if k not in ("online", "total"))
+    assert budget["online"]["s"] < budget["total"]["s"] and parts <= budget["total"]["s"] + 0.05
+    log_lines = [line for line in (out / "log.txt").read_text().splitlines() if not line.startswith(("mask ", "#"))]
+    assert [line for line in log_lines if line][-1].split(" ", 1)[1].startswith("time budget with the outputs written")
     # semantic features: a provider ran and each keyframe has its PCA picture
     assert metrics["feature_provider"] in ("files", "dino", "plain")
     n_kf = sum(1 for line in (out / "keyframes.txt").read_text().splitlines() if not line.startswith("#"))
