@@ -210,6 +210,10 @@ class DinoProvider:
         self.__dict__.update(state)
         self._session = None
 
+    def release(self) -> None:
+        """Drop the onnxruntime session (made again from the model file on the next call)."""
+        self._session = None
+
     def preprocess(self, rgb: UInt8[np.ndarray, "H W 3"]) -> Float[np.ndarray, "1 3 h w"]:
         h0, w0 = rgb.shape[:2]
         w, h = input_size(w0, h0, self.short_side)

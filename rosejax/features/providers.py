@@ -83,6 +83,14 @@ class FeatureProvider(Protocol):
                  stem: str) -> Float[np.ndarray, "h w D"]: ...
 
 
+def release_model(provider) -> None:
+    """Free a provider's model until its next call (optional ``release()``; the dino session holds
+    ~0.2 GB, and the back end calls it only in the wide-baseline reseed)."""
+    release = getattr(provider, "release", None)
+    if callable(release):
+        release()
+
+
 def check_rgb(rgb: np.ndarray) -> np.ndarray:
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 1:

@@ -317,6 +317,10 @@ def wide_reseed(ctx: Context, s: RunState) -> RunState:
         return s
     with ctx.log.stage("reseed"):
         seeds, used, observed = wide_seeds(ctx, s)
+        if s.semantic is not None:  # its last use: the final fit has no feature term
+            from rosejax.features.providers import release_model
+
+            release_model(s.semantic[0])
         pool, n_new = s.pool, 0
         for k, g in seeds:
             pool = add_gaussians(pool, g, anchor=k)

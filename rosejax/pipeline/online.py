@@ -634,4 +634,8 @@ def finish(ctx: Context, s: RunState) -> RunState:
         raise InputError(f"{ctx.seq.path}: fewer than 2 usable frames")
     if float(ctx.cfg["mapping"]["carve"]) > 0:
         ctx.log(f"online free-space carving: {s.front.carved} Gaussians that a keyframe saw through removed")
+    if s.semantic is not None:  # the back end needs the model only in the reseed
+        from rosejax.features.providers import release_model
+
+        release_model(s.semantic[0])
     return dataclasses.replace(s, masks=s.masker.masks.copy())

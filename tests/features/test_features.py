@@ -27,6 +27,7 @@ from rosejax.features import (
     train_autoencoder,
 )
 from rosejax.features import dino as dino_mod
+from rosejax.features.providers import release_model
 
 RNG = np.random.default_rng(0)
 RGB = RNG.integers(0, 255, (24, 32, 3), dtype=np.uint8)
@@ -320,3 +321,8 @@ def test_dino_provider_pickles_without_its_session_and_gives_the_same_tokens():
     q = pickle.loads(pickle.dumps(p))  # a recorded stage / a checkpoint holds the provider
     assert q._session is None and q.model_path == p.model_path
     np.testing.assert_array_equal(q(img, 0, "x"), a)
+    # release() frees the session until the next call, which gives the same tokens
+    release_model(q)
+    assert q._session is None
+    np.testing.assert_array_equal(q(img, 0, "x"), a)
+    release_model(PlainProvider())  # a provider without a model: nothing to do
