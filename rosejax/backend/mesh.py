@@ -21,8 +21,9 @@ BOUNDS_MARGIN: float = 1.5
 #: refuse volumes larger than this many voxels (about 1.2 GB of float32 state)
 MAX_VOXELS: int = 100_000_000
 #: voxels fused at a time (each through every frame): bounds the per-frame temporaries (~60 bytes
-#: a voxel) without changing the result
-CHUNK_VOXELS: int = 1 << 21
+#: a voxel) without changing the result. On teddy's 39 keyframes: 2^21 / 2^19 / 2^18 -> peak
+#: 388 / 240 / 225 MiB, 23.9 / 20.3 / 19.1 s (the smaller chunks stay in cache), the same mesh
+CHUNK_VOXELS: int = 1 << 18
 
 
 def _backproject(depth, K, c2w, stride=4):

@@ -53,9 +53,16 @@ class RefineParams:
     w_depth: float | None = None
 
 
-#: the dtypes ``Views.compact`` stores: 8-bit colour, half-precision depth, confidence and
-#: static weight (9 bytes a pixel, not 24: the views are the refinement's largest array)
-VIEW_DTYPES: dict = {"rgb": jnp.uint8, "depth": jnp.float16, "confidence": jnp.float16, "static": jnp.float16}
+#: the dtypes :func:`compact_view` stores (the views are the refinement's largest array): the colour
+#: in 8 bits and the static weight in half precision (exact for the front end's uint8 / 255 images
+#: and 0 / 1 masks, so the refinement is bit for bit the float32 one); depth and confidence stay
+#: float32 (half precision moved the rounds' masks: teddy 0.49 -> 0.56 % masked). 13 bytes a
+#: pixel, not 24.
+VIEW_DTYPES: dict = {"rgb": jnp.uint8, "depth": jnp.float32, "confidence": jnp.float32, "static": jnp.float16}
+
+
+#: uint8 -> its float32 value / 255, as numpy (and so the front end) computes it
+U8_TO_UNIT: np.ndarray = np.arange(256, dtype=np.float32) / np.float32(255)
 
 
 def compact_view(name: str, x: np.ndarray) -> np.ndarray:
@@ -80,7 +87,8 @@ class Views(eqx.Module):
     def at(self, k) -> tuple[Array, Array, Array, Array]:
         """View k in float32: (rgb (H, W, 3) in [0, 1], depth, confidence, static (H, W))."""
         rgb = self.rgb[k]
-        rgb = rgb.astype(jnp.float32) / 255.0 if rgb.dtype == jnp.uint8 else rgb.astype(jnp.float32)
+        # a table, not a division: XLA's float32 x / 255 differs from numpy's in the last bit
+        rgb = jnp.asarray(U8_TO_UNIT)[rgb] if rgb.dtype == jnp.uint8 else rgb.astype(jnp.float32)
         return rgb, self.depth[k].astype(jnp.float32), self.confidence[k].astype(jnp.float32), \
             self.static[k].astype(jnp.float32)
 

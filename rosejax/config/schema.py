@@ -271,7 +271,7 @@ class RefineSettings:
                                     "opacity clipped to this (3DGS's reset: clears floaters; 0: off)")
     prune_opacity: float = _f(0.02, "... and ends removing the Gaussians still below this")
     max_views: int = _f(400, "at most this many frames held for it (evenly thinned; keyframes always kept)")
-    max_view_mib: float = _f(512.0, "... and at most this many MiB of them (9 bytes a pixel: 776 views at 320x240; "
+    max_view_mib: float = _f(512.0, "... and at most this many MiB of them (13 bytes a pixel: 537 views at 320x240; "
                                     "evenly thinned, the keyframes too when they alone are over it; 0: no limit)")
     wide_reseed: bool = _f(True, "monocular: before the final fit, each keyframe is triangulated against a "
                                  "wide-baseline keyframe at the final poses and seeded where the map's depth is off "

@@ -109,9 +109,9 @@ def bundle_adjust(ctx: Context, s: RunState) -> RunState:
     return dataclasses.replace(s.with_pool(pool), poses=poses, camera=camera)
 
 
-#: bytes a pixel of one refinement view as ``Views.compact_array`` holds it: uint8 rgb (3), float16
-#: depth, confidence and static (2 each)
-VIEW_BYTES_PER_PIXEL: int = 9
+#: bytes a pixel of one refinement view as ``compact_view`` holds it: uint8 rgb (3), float32 depth
+#: and confidence (4 each), float16 static (2)
+VIEW_BYTES_PER_PIXEL: int = 13
 
 
 def thinned(frames: list[int], n: int) -> list[int]:
@@ -151,8 +151,8 @@ def refine_views(ctx: Context, s: RunState) -> tuple[list[int], Views]:
     all) by its colour off its motion mask (a region a mover hid in every keyframe is filled from
     the frames that saw it), as many as refine.max_views and refine.max_view_mib allow. Each of
     Views' arrays is filled on the host in its compact dtype (``compact_view``) and moved to the
-    device before the next one is made (the host holds at most one: the images, a third of the
-    views' bytes). -> (frames, Views)."""
+    device before the next one is made (the host holds at most one: the depths or the
+    confidences, under a third of the views' bytes). -> (frames, Views)."""
     w, h = ctx.size
     r = ctx.cfg["refine"]
     max_mib = float(r["max_view_mib"])

@@ -237,17 +237,16 @@ def test_refine_views_are_the_stacked_views_of_before(max_view_mib):
     frames = refine_frames(kf_frames, list(range(n)), "all", 400, max_view_mib, VIEW_BYTES_PER_PIXEL * H * W)
     ref_used, ref, ref_w2c = _reference_views(ctx, s, frames)
     assert used == ref_used and (len(frames) == 8 if max_view_mib else 9 not in used and len(used) == n - 1)
-    # the views hold the reference compacted (8-bit colour, half-precision depth, confidence, static)
-    # bit for bit, and give it back in float32 within that rounding (the colour: exactly)
+    # the views hold the reference compacted (8-bit colour, a half-precision static weight) and give
+    # it back in float32 bit for bit: the front end's images are uint8 / 255, its masks 0 / 1
     for name, got, want in zip(("rgb", "depth", "confidence", "static"),
                                (views.rgb, views.depth, views.confidence, views.static), ref):
-        assert got.dtype == VIEW_DTYPES[name] and got.nbytes == got.size * np.dtype(VIEW_DTYPES[name]).itemsize
+        assert got.dtype == VIEW_DTYPES[name]
         np.testing.assert_array_equal(_bits(np.asarray(got)), _bits(np.stack([compact_view(name, x) for x in want])))
     for k in range(len(used)):
-        for name, got, want in zip(("rgb", "depth", "confidence", "static"), views.at(k), ref):
+        for got, want in zip(views.at(k), ref):
             assert got.dtype == jnp.float32
-            np.testing.assert_allclose(np.asarray(got), want[k], rtol=0 if name == "rgb" else 2**-11,
-                                       atol=1e-7 if name == "rgb" else 0)
+            np.testing.assert_array_equal(_bits(np.asarray(got)), _bits(want[k].astype(np.float32)))
     assert VIEW_BYTES_PER_PIXEL == sum(np.dtype(VIEW_DTYPES[n]).itemsize * (3 if n == "rgb" else 1) for n in VIEW_DTYPES)
     np.testing.assert_array_equal(np.asarray(views.w2c), ref_w2c)
 
