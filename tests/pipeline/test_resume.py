@@ -72,7 +72,7 @@ def test_resume_refuses_another_sequence_or_config(tmp_path):
 
 def test_the_first_signal_asks_for_a_stop_and_the_second_aborts():
     lines = []
-    before = signal.getsignal(signal.SIGTERM)
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     with checkpoint.StopSignals(lines.append) as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.requested == signal.SIGTERM and "SIGTERM" in lines[0]
@@ -84,7 +84,8 @@ def test_the_first_signal_asks_for_a_stop_and_the_second_aborts():
         stop.abort_on_signal()  # the outputs are being written: no boundary left
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # given back as it was (default_int_handler; SIG_IGN in a job that a shell started in the background)
+    assert signal.getsignal(signal.SIGINT) is before_int
     err = checkpoint.Stopped(signal.SIGINT, "frame 15 of 24", "/x/.run.checkpoint")
     assert err.exit_code == 130 and str(err).startswith("stopped by SIGINT before frame 15 of 24")
 
