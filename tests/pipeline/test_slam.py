@@ -291,7 +291,8 @@ def test_run_writes_every_output_and_tracks_the_static_room(static_dir, tmp_path
     assert {"write_files", "write_mesh", "write_report", "online", "total"} <= set(budget)
     assert budget["total"]["s"] == metrics["seconds_total"]
     parts = sum(v["s"] for k, v in budget.items() if k not in ("online", "total"))
-    assert budget["online"]["s"] < budget["total"]["s"] and parts <= budget["total"]["s"] + 0.05
+    assert budget["online"]["s"] < budget["total"]["s"]
+    assert parts <= budget["total"]["s"] + 0.005 * len(budget)  # each part rounded to 0.01 s
     log_lines = [line for line in (out / "log.txt").read_text().splitlines() if not line.startswith(("mask ", "#"))]
     assert [line for line in log_lines if line][-1].split(" ", 1)[1].startswith("time budget with the outputs written")
     # semantic features: a provider ran and each keyframe has its PCA picture
