@@ -11,6 +11,7 @@ Fewer arenas (:func:`limit_arenas`, before the first thread starts) and a trim b
 from __future__ import annotations
 
 import ctypes
+import functools
 import sys
 
 #: mallopt's parameter for the number of arenas (malloc.h)
@@ -19,14 +20,17 @@ M_ARENA_MAX: int = -8
 ARENAS: int = 2
 
 
-def _glibc():
-    if not sys.platform.startswith("linux"):
-        return None
+@functools.cache
+def _load_glibc():
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:  # musl and others: their malloc has no arenas to tune
         return None
     return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+
+
+def _glibc():
+    return _load_glibc() if sys.platform.startswith("linux") else None
 
 
 def limit_arenas(n: int = ARENAS) -> bool:

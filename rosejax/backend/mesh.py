@@ -102,10 +102,10 @@ def tsdf_fusion(
             val = np.minimum(1.0, sdf / trunc)
             wt = c_weight[idx]
             c_tsdf[idx] = (c_tsdf[idx] * wt + val) / (wt + 1)
-            if c_rgb is not None:
-                c = np.asarray(colors[t], np.float32)
+            if c_rgb is not None:  # only the pixels the chunk samples, not the whole image per chunk
+                c = np.asarray(colors[t][v[idx], u[idx]], np.float32)
                 c = c / 255.0 if colors.dtype == np.uint8 else c
-                c_rgb[idx] = (c_rgb[idx] * wt[:, None] + c[v[idx], u[idx]]) / (wt[:, None] + 1)
+                c_rgb[idx] = (c_rgb[idx] * wt[:, None] + c) / (wt[:, None] + 1)
             c_weight[idx] = wt + 1
     vol = tsdf.reshape(dims)
     observed = weight.reshape(dims) > 0

@@ -21,7 +21,7 @@ from rosejax.core.types import Camera
 from rosejax.errors import InputError
 from rosejax.frontend import depth as frontend
 from rosejax.pipeline.context import Context
-from rosejax.pipeline.online import apply_mask_edits, encoded_features, step_params_at
+from rosejax.pipeline.online import apply_mask_edits, encoded_features, release_features, step_params_at
 from rosejax.pipeline.records import RunState, invert
 from rosejax.pipeline.segments import segmented_adjustment
 
@@ -109,9 +109,9 @@ def bundle_adjust(ctx: Context, s: RunState) -> RunState:
     return dataclasses.replace(s.with_pool(pool), poses=poses, camera=camera)
 
 
-#: bytes a pixel of one refinement view as ``compact_view`` holds it: uint8 rgb (3), float32 depth
-#: and confidence (4 each), float16 static (2)
-VIEW_BYTES_PER_PIXEL: int = 13
+#: bytes a pixel of one refinement view as ``compact_view`` holds it (13: uint8 rgb, float32 depth
+#: and confidence, float16 static)
+VIEW_BYTES_PER_PIXEL: int = sum(np.dtype(d).itemsize * (3 if n == "rgb" else 1) for n, d in VIEW_DTYPES.items())
 
 
 def thinned(frames: list[int], n: int) -> list[int]:
@@ -317,10 +317,7 @@ def wide_reseed(ctx: Context, s: RunState) -> RunState:
         return s
     with ctx.log.stage("reseed"):
         seeds, used, observed = wide_seeds(ctx, s)
-        if s.semantic is not None:  # its last use: the final fit has no feature term
-            from rosejax.features.providers import release_model
-
-            release_model(s.semantic[0])
+        release_features(s)  # its last use: the final fit has no feature term
         pool, n_new = s.pool, 0
         for k, g in seeds:
             pool = add_gaussians(pool, g, anchor=k)

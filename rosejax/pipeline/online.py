@@ -114,6 +114,14 @@ def encoded_features(ctx: Context, s: RunState, i: int, rgb: np.ndarray):
     return np.asarray(encode_map(ae, jnp.asarray(provider(rgb, i, ctx.seq.stems[i])), ctx.size))
 
 
+def release_features(s: RunState) -> None:
+    """Free the feature provider's model until its next call (``providers.release_model``)."""
+    if s.semantic is not None:
+        from rosejax.features.providers import release_model
+
+        release_model(s.semantic[0])
+
+
 def semantic_target(ctx: Context, s: RunState, i: int, rgb: np.ndarray):
     """A keyframe's mapping target (encoded_features), timed per keyframe."""
     if s.semantic is None:
@@ -634,8 +642,5 @@ def finish(ctx: Context, s: RunState) -> RunState:
         raise InputError(f"{ctx.seq.path}: fewer than 2 usable frames")
     if float(ctx.cfg["mapping"]["carve"]) > 0:
         ctx.log(f"online free-space carving: {s.front.carved} Gaussians that a keyframe saw through removed")
-    if s.semantic is not None:  # the back end needs the model only in the reseed
-        from rosejax.features.providers import release_model
-
-        release_model(s.semantic[0])
+    release_features(s)  # the back end needs the model only in the reseed
     return dataclasses.replace(s, masks=s.masker.masks.copy())
