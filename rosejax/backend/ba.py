@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg
 import numpy as np
+import scipy.optimize
 from jax.custom_derivatives import SymbolicZero
 
 from rosejax.backend.tracks import MIN_POINTS_PER_STAR, STAR_POINTS, Star
@@ -166,8 +167,46 @@ def _init_star(star: Star, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
         if not ok[v] or both.sum() < MIN_POINTS_PER_STAR:
             ok[v] = False
             continue
-        ts[v] *= float(np.median(rhos[v][both] / rhos[0][both]))
+        ts[v] *= view_scale(K[0, 0], pp, star.pts[both], star.obs[v][both], Rs[v], ts[v], rhos[0][both],
+                            float(np.median(rhos[v][both] / rhos[0][both])))
     return Rs, ts, ok
+
+
+#: candidate baselines of a view relative to its star's first view (see :func:`view_scale`):
+#: 1e-4 (a camera at rest) to 1e3, about 33 % apart. Fixed: a search range, not a tuning
+VIEW_SCALE_GRID: np.ndarray = np.geomspace(1e-4, 1e3, 57)
+
+
+def view_scale(f, pp, pts, obs, R, t, rho0, ratio: float) -> float:
+    """The length s of a view's unit two-view translation t in its star's gauge (the first
+    view's baseline): the s whose pose (R, s t) reprojects the points at the first view's inverse
+    depths rho0 (N,) best (soft-L1), over VIEW_SCALE_GRID and the median depth ratio ``ratio``,
+    refined in log s between the best candidate's neighbours.
+
+    The median ratio of the two views' inverse depths alone fails where a view has no parallax
+    (a robot at rest): its two-view depths are noise and the ratio can be 70 first-view
+    baselines, a start the bundle adjustment does not recover from (M3DGR: 236 px residuals)."""
+    c = np.asarray(pp, np.float64)
+    ray = np.concatenate([(pts - c) / f, np.ones((len(pts), 1))], 1)  # (N, 3)
+    a = ray @ R.T  # (N, 3)
+    b = rho0[:, None] * t[None, :]  # (N, 3)
+
+    def cost(s: float) -> float:
+        q = a + s * b
+        z = np.where(np.abs(q[:, 2:]) < 1e-9, 1e-9, q[:, 2:])
+        r2 = np.sum((f * q[:, :2] / z + c - obs) ** 2, 1)
+        r2 = np.where(q[:, 2] > 0, r2, 1e12)  # behind the camera
+        return float(np.sum(np.sqrt(1.0 + r2 / REFINE_LOSS_SCALE_PX ** 2) - 1.0))
+
+    cands = np.append(VIEW_SCALE_GRID, ratio) if np.isfinite(ratio) and ratio > 0 else VIEW_SCALE_GRID
+    costs = np.array([cost(s) for s in cands])
+    k = int(np.argmin(costs))
+    if k >= len(VIEW_SCALE_GRID):  # the median ratio itself
+        return float(cands[k])
+    lo, hi = VIEW_SCALE_GRID[max(k - 1, 0)], VIEW_SCALE_GRID[min(k + 1, len(VIEW_SCALE_GRID) - 1)]
+    res = scipy.optimize.minimize_scalar(lambda u: cost(math.exp(u)), bounds=(math.log(lo), math.log(hi)),
+                                         method="bounded", options={"xatol": 1e-3})
+    return float(math.exp(res.x)) if res.fun <= costs[k] else float(cands[k])
 
 
 def _init_graph(stars: Sequence[Star], inits: Sequence[tuple], link: bool = True):

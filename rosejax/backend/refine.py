@@ -119,7 +119,10 @@ def make_optimizer(params: RefineParams, depth_scale: float) -> optax.GradientTr
     """Adam on the map (mapping rates), the pose twists (per-DOF rates) and log f."""
     on = lambda flag: 1.0 if flag else 0.0  # noqa: E731 (a switched-off group gets zero steps)
     lr_pose = -on(params.refine_poses) * jnp.array([params.lr_translation * depth_scale] * 3 + [params.lr_rotation] * 3)
-    fields = {k: optax.adam(lr) for k, lr in params.step.learning_rates().items()}
+    # the refinement's loss renders no features (``without_features``): their gradient is zero, so
+    # Adam would leave them as they are at the cost of 16 of the 30 floats per Gaussian it updates
+    fields = {k: optax.set_to_zero() if k == "features" else optax.adam(lr)
+              for k, lr in params.step.learning_rates().items()}
     labels = (Gaussians(*fields), "xi", "focal")
     return optax.multi_transform(
         {**fields, "xi": optax.chain(optax.scale_by_adam(), _per_dof_scale(lr_pose)),

@@ -160,3 +160,27 @@ def test_minimum_moves_continuously_with_float_noise():
     extent = np.linalg.norm(c_a - c_a[0], axis=1).max()
     assert np.abs(c_a - c_b).max() / extent < 1e-4
     assert np.abs(w_a[:, :3, :3] - w_b[:, :3, :3]).max() < 1e-4
+
+
+@pytest.mark.parametrize("s_true", [0.37, 0.0])
+def test_view_scale_finds_the_baseline_where_the_depth_ratio_is_noise(s_true):
+    """A star's view gets the baseline that reprojects the first view's structure best, also
+    when the two-view depth ratio is garbage (70 first-view baselines, as a view of a camera at
+    rest gave on M3DGR) and when the view did not move at all."""
+    rng = np.random.default_rng(5)
+    K = epipolar.intrinsics(260.0, W, H)
+    pp = (K[0, 2], K[1, 2])
+    X = np.c_[rng.uniform(-1.5, 1.5, (120, 2)), rng.uniform(2.0, 5.0, 120)]  # reference camera frame
+    pts, _ = _project(K, np.eye(4), X)
+    rho0 = 1.0 / X[:, 2]  # inverse depth along the ray in units of the first view's (unit) baseline
+    R = _rot([0.1, 1.0, 0.0], 3.0)
+    t = np.array([0.6, 0.1, 0.79]) / np.linalg.norm([0.6, 0.1, 0.79])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, s_true * t
+    obs, _ = _project(K, T, X)
+    obs = obs + rng.normal(0, 0.2, obs.shape)
+    s = ba.view_scale(K[0, 0], pp, pts, obs, R, t, rho0, ratio=70.0)
+    if s_true > 0:
+        assert abs(s / s_true - 1) < 0.02
+    else:
+        assert s < 2e-3

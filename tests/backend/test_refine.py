@@ -342,3 +342,24 @@ def test_a_mask_round_spares_what_another_keyframe_saw_as_static_surface():
     np.testing.assert_array_equal(keep, [True, False, False, False])
     mask0 = np.ones((h, w), bool)  # keyframe 0 masked whole: all three of its Gaussians are candidates
     assert spared(s, {0: mask0}, jnp.asarray(np.r_[keep, np.zeros(8 - n, bool)])) == 1
+
+
+def test_refinement_optimiser_keeps_no_moments_for_the_features():
+    """The refinement's loss renders no features, so its Adam carries no state for them (16 of
+    the 30 floats per Gaussian) and leaves them bit for bit as they were; the other fields get
+    Adam's two moments each."""
+    from rosejax.backend.refine import RefineParams, make_optimizer
+    from rosejax.core.state import add_gaussians, empty_pool
+    from tests.helpers import random_gaussians
+
+    d = 5
+    pool = add_gaussians(empty_pool(64, d), random_gaussians(40, d=d))
+    opt = make_optimizer(RefineParams(), 1.0)
+    params = (pool.gaussians, jnp.zeros((2, 6)), jnp.float32(0.0))
+    state = opt.init(params)
+    widths = [x.shape[-1] for x in jax.tree_util.tree_leaves(state) if x.ndim == 2 and x.shape[0] == 64]
+    assert d not in widths and sorted(widths) == sorted([3, 3, 3, 3, 4, 4, 3, 3])
+    grads = jax.tree_util.tree_map(jnp.ones_like, params)  # a non-zero feature gradient is ignored too
+    updates, _ = opt.update(grads, state, params)
+    assert not np.any(np.asarray(updates[0].features))
+    assert np.all(np.asarray(updates[0].means) != 0)
