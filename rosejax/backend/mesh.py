@@ -7,6 +7,8 @@ array and scikit-image's marching cubes runs on the CPU.
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
@@ -24,6 +26,21 @@ MAX_VOXELS: int = 100_000_000
 #: a voxel) without changing the result. On teddy's 39 keyframes: 2^21 / 2^19 / 2^18 -> peak
 #: 388 / 240 / 225 MiB, 23.9 / 20.3 / 19.1 s (the smaller chunks stay in cache), the same mesh
 CHUNK_VOXELS: int = 1 << 18
+
+
+def _native_fuse():
+    """The C kernel rj_tsdf_fuse (rosejax/raster/_native/raster.c) as a ctypes function, or None
+    when the native library is not built, is turned off, or predates it."""
+    from rosejax.raster import native
+
+    if not native.available():
+        return None
+    fn = getattr(native._LIB, "rj_tsdf_fuse", None)
+    if fn is not None and fn.argtypes is None:
+        p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+        fn.argtypes = [p, i64, i64, i64, p, p, p, i64, i64, i64, p, f32, f32, p, p, p]
+        fn.restype = ctypes.c_int
+    return fn
 
 
 def _backproject(depth, K, c2w, stride=4):
@@ -46,8 +63,14 @@ def tsdf_fusion(
     truncation: float | None = None,
     max_depth: float | None = None,
     chunk_voxels: int = CHUNK_VOXELS,
+    native: bool | None = None,
 ) -> trimesh.Trimesh:
-    """Fuse depth maps into a truncated signed distance volume and extract its zero level set."""
+    """Fuse depth maps into a truncated signed distance volume and extract its zero level set.
+
+    native: fuse with the C kernel (OpenMP over voxels; None: when it is built and not turned
+    off by ROSEJAX_NATIVE=0) or with the numpy loop below, its reference (chunked: bounded
+    temporaries). They give the same volume, bit for bit (tests/backend/test_mesh.py).
+    """
     depths = np.asarray(depths, np.float32)
     if depths.ndim != 3 or len(depths) == 0:
         raise InputError(f"depths has shape {depths.shape}, expected (T, H, W) with T >= 1")
@@ -76,37 +99,59 @@ def tsdf_fusion(
     rgb = np.zeros((n_vox, 3), np.float32) if colors is not None else None
     h, w = dep.shape[1:]
     w2cs = [np.linalg.inv(p) for p in c2w]
-    # the voxels in chunks, each through every frame in order (a voxel's running average sees
-    # the frames in the same order as a whole-volume pass): the per-frame temporaries are a
-    # chunk's, not the volume's (a 30 M-voxel volume needed ~3 GB of them)
-    for start in range(0, n_vox, chunk_voxels):
-        sl = slice(start, min(start + chunk_voxels, n_vox))
-        ijk = np.stack(np.unravel_index(np.arange(sl.start, sl.stop), dims), -1).astype(np.float32)
-        centres = (ijk * voxel_size + lo).astype(np.float32)  # voxel centres, world frame (C, 3)
-        c_tsdf, c_weight = tsdf[sl], weight[sl]  # views: updated in place
-        c_rgb = rgb[sl] if rgb is not None else None
-        for t in range(len(dep)):
-            w2c = w2cs[t]
-            cam = centres @ w2c[:3, :3].T.astype(np.float32) + w2c[:3, 3].astype(np.float32)
-            z = cam[:, 2]
-            front = z > 1e-6
-            zs = np.where(front, z, 1.0)
-            u = np.rint(K[0, 0] * cam[:, 0] / zs + K[0, 2]).astype(np.int64)
-            v = np.rint(K[1, 1] * cam[:, 1] / zs + K[1, 2]).astype(np.int64)
-            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            idx = np.nonzero(inside)[0]
-            d = dep[t][v[idx], u[idx]]
-            sdf = d - z[idx]
-            use = (d > 0) & (sdf > -trunc)  # behind the surface by more than trunc: unknown
-            idx, sdf = idx[use], sdf[use]
-            val = np.minimum(1.0, sdf / trunc)
-            wt = c_weight[idx]
-            c_tsdf[idx] = (c_tsdf[idx] * wt + val) / (wt + 1)
-            if c_rgb is not None:  # only the pixels the chunk samples, not the whole image per chunk
-                c = np.asarray(colors[t][v[idx], u[idx]], np.float32)
-                c = c / 255.0 if colors.dtype == np.uint8 else c
-                c_rgb[idx] = (c_rgb[idx] * wt[:, None] + c) / (wt[:, None] + 1)
-            c_weight[idx] = wt + 1
+    fuse = _native_fuse() if native is None or native else None
+    if native and fuse is None:
+        raise InputError("tsdf_fusion: native=True but the native kernel is not available")
+    if fuse is not None:
+        rt = np.stack([np.concatenate([m[:3, :3].astype(np.float32).ravel(), m[:3, 3].astype(np.float32)])
+                       for m in w2cs])  # (T, 12) float32, as the reference casts them
+        kk = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
+        col = None
+        if colors is not None:  # the reference's per-sample conversion, done once
+            col = np.ascontiguousarray(colors, np.float32) / np.float32(255.0) if colors.dtype == np.uint8 \
+                else np.ascontiguousarray(colors, np.float32)
+        dep32 = np.ascontiguousarray(dep, np.float32)
+        lo64 = np.ascontiguousarray(lo, np.float64)
+        fuse(dep32.ctypes.data, len(dep32), h, w, rt.ctypes.data, kk.ctypes.data,
+             None if col is None else col.ctypes.data, int(dims[0]), int(dims[1]), int(dims[2]),
+             lo64.ctypes.data, float(voxel_size), float(trunc), tsdf.ctypes.data, weight.ctypes.data,
+             None if rgb is None else rgb.ctypes.data)
+    else:
+        # the voxels in chunks, each through every frame in order (a voxel's running average sees
+        # the frames in the same order as a whole-volume pass): the per-frame temporaries are a
+        # chunk's, not the volume's (a 30 M-voxel volume needed ~3 GB of them)
+        for start in range(0, n_vox, chunk_voxels):
+            sl = slice(start, min(start + chunk_voxels, n_vox))
+            ijk = np.stack(np.unravel_index(np.arange(sl.start, sl.stop), dims), -1).astype(np.float32)
+            centres = (ijk * voxel_size + lo).astype(np.float32).T.copy()  # voxel centres, world frame (3, C)
+            c_tsdf, c_weight = tsdf[sl], weight[sl]  # views: updated in place
+            c_rgb = rgb[sl] if rgb is not None else None
+            for t in range(len(dep)):
+                w2c = w2cs[t]
+                # R x + t as three float32 products summed in order (not a BLAS matmul, whose
+                # order and FMA use vary): the C kernel does the same, to the last bit
+                R, tr = w2c[:3, :3].astype(np.float32), w2c[:3, 3].astype(np.float32)
+                cam = [((centres[0] * R[a, 0] + centres[1] * R[a, 1]) + centres[2] * R[a, 2]) + tr[a]
+                       for a in range(3)]
+                z = cam[2]
+                front = z > 1e-6
+                zs = np.where(front, z, 1.0)
+                u = np.rint(K[0, 0] * cam[0] / zs + K[0, 2]).astype(np.int64)
+                v = np.rint(K[1, 1] * cam[1] / zs + K[1, 2]).astype(np.int64)
+                inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+                idx = np.nonzero(inside)[0]
+                d = dep[t][v[idx], u[idx]]
+                sdf = d - z[idx]
+                use = (d > 0) & (sdf > -trunc)  # behind the surface by more than trunc: unknown
+                idx, sdf = idx[use], sdf[use]
+                val = np.minimum(1.0, sdf / trunc)
+                wt = c_weight[idx]
+                c_tsdf[idx] = (c_tsdf[idx] * wt + val) / (wt + 1)
+                if c_rgb is not None:  # only the pixels the chunk samples, not the whole image per chunk
+                    c = np.asarray(colors[t][v[idx], u[idx]], np.float32)
+                    c = c / 255.0 if colors.dtype == np.uint8 else c
+                    c_rgb[idx] = (c_rgb[idx] * wt[:, None] + c) / (wt[:, None] + 1)
+                c_weight[idx] = wt + 1
     vol = tsdf.reshape(dims)
     observed = weight.reshape(dims) > 0
     if not observed.any() or vol[observed].min() > 0 or vol[observed].max() < 0:

@@ -627,6 +627,63 @@ EXPORT void rj_set_num_threads(int n) {
 #endif
 }
 
+/* TSDF fusion (rosejax.backend.mesh.tsdf_fusion, whose numpy loop is the reference): every
+ * voxel of a d0 x d1 x d2 volume (C order) through the T depth maps in order, each voxel a
+ * running average of min(1, sdf / trunc) over the frames whose pixel it projects to with depth
+ * and sdf > -trunc. OpenMP over voxels: each voxel is independent, so the result does not
+ * depend on the thread count. The arithmetic is the reference's, operation for operation
+ * (float32 voxel centres and camera coordinates summed in the same order, the pixel in
+ * double), so the volume is the same bit for bit. Compiled in the shared (baseline ISA) part,
+ * and the sums through a volatile: no FMA contraction, no reassociation.
+ * dep (T, H, W) float32 (0: none); rt (T, 12) float32 rows of w2c[:3, :3] then w2c[:3, 3];
+ * K: fx, fy, cx, cy; colors (T, H, W, 3) float32 in [0, 1] or NULL; lo (3) double;
+ * tsdf, weight (N) and rgb (N, 3) or NULL: updated in place. Returns 0. */
+EXPORT int rj_tsdf_fuse(const float *dep, int64_t T, int64_t H, int64_t W, const float *rt,
+                        const double *K, const float *colors, int64_t d0, int64_t d1, int64_t d2,
+                        const double *lo, float voxel, float trunc, float *tsdf, float *weight,
+                        float *rgb) {
+    const int64_t n = d0 * d1 * d2;
+#ifdef _OPENMP
+#pragma omp parallel for schedule(static, 4096)
+#endif
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t ijk[3] = {i / (d1 * d2), (i / d2) % d1, i % d2};
+        float c[3];
+        for (int a = 0; a < 3; a++) c[a] = (float)((double)((float)ijk[a] * voxel) + lo[a]);
+        float ts = tsdf[i], wt = weight[i];
+        float col[3] = {0.0f, 0.0f, 0.0f};
+        if (rgb) for (int a = 0; a < 3; a++) col[a] = rgb[3 * i + a];
+        for (int64_t t = 0; t < T; t++) {
+            const float *m = rt + 12 * t;
+            float cam[3];
+            for (int a = 0; a < 3; a++) {
+                volatile float acc = c[0] * m[3 * a];
+                acc = acc + c[1] * m[3 * a + 1];
+                acc = acc + c[2] * m[3 * a + 2];
+                cam[a] = acc + m[9 + a];
+            }
+            const float z = cam[2];
+            if (!(z > 1e-6f)) continue;
+            const double u = nearbyint(K[0] * (double)cam[0] / (double)z + K[2]);
+            const double v = nearbyint(K[1] * (double)cam[1] / (double)z + K[3]);
+            if (!(u >= 0 && u < (double)W && v >= 0 && v < (double)H)) continue;
+            const int64_t px = (t * H + (int64_t)v) * W + (int64_t)u;
+            const float d = dep[px];
+            const float sdf = d - z;
+            if (!(d > 0.0f && sdf > -trunc)) continue;
+            const float val = fminf(1.0f, sdf / trunc);
+            ts = (ts * wt + val) / (wt + 1.0f);
+            if (rgb)
+                for (int a = 0; a < 3; a++) col[a] = (col[a] * wt + colors[3 * px + a]) / (wt + 1.0f);
+            wt = wt + 1.0f;
+        }
+        tsdf[i] = ts;
+        weight[i] = wt;
+        if (rgb) for (int a = 0; a < 3; a++) rgb[3 * i + a] = col[a];
+    }
+    return 0;
+}
+
 /* the kernels in use: "base", "avx2" or "avx512" */
 EXPORT const char *rj_isa(void) { return kernels()->name; }
 
