@@ -246,6 +246,9 @@ def main(argv=None) -> int:
     from rosejax import heap
 
     heap.limit_arenas()  # before JAX and onnxruntime start their threads
+    from rosejax import xla_cache
+
+    xla_cache.enable()  # compiled programs from the last run on this host (ROSEJAX_XLA_CACHE=0: off)
     if args.viz:  # before the run, not after it: a missing extra is one line, at once
         from rosejax.viz import require_rerun
 
