@@ -72,6 +72,7 @@ def tsdf_fusion(
     temporaries). They give the same volume, bit for bit (tests/backend/test_mesh.py).
     """
     depths = np.asarray(depths, np.float32)
+    K = np.asarray(K, np.float64)  # the pixel of a voxel in double, in both paths
     if depths.ndim != 3 or len(depths) == 0:
         raise InputError(f"depths has shape {depths.shape}, expected (T, H, W) with T >= 1")
     if c2w.shape != (len(depths), 4, 4):

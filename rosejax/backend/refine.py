@@ -116,7 +116,8 @@ def _loss(gaussians, xi, log_focal, active, camera, views: Views, k, capacity, w
 
 
 def make_optimizer(params: RefineParams, depth_scale: float) -> optax.GradientTransformation:
-    """Adam on the map (mapping rates), the pose twists (per-DOF rates) and log f."""
+    """Adam on the map (mapping rates; not the features, which the refinement does not render),
+    the pose twists (per-DOF rates) and log f."""
     on = lambda flag: 1.0 if flag else 0.0  # noqa: E731 (a switched-off group gets zero steps)
     lr_pose = -on(params.refine_poses) * jnp.array([params.lr_translation * depth_scale] * 3 + [params.lr_rotation] * 3)
     # the refinement's loss renders no features (``without_features``): their gradient is zero, so

@@ -86,9 +86,10 @@ def slow_start():
     return rgb, c2w, seq.K, K
 
 
-@pytest.mark.xfail(reason="known: on this 128x96 clip the focal comes out 384 px (the clip's start "
-                   "searched first) or 61 px (the whole-clip search alone) against 115.2; issue 29", strict=False)
 def test_search_finds_the_parallax_after_a_still_start(slow_start):
+    """The pairs with parallax come after the still frames, and the focal is right: the views of
+    the still frames join the stars at the baseline that fits them (ba.view_scale; with the
+    two-view depth ratio it came out 384 px against 115.2)."""
     rgb, _, K_true, hold = slow_start
     frames = CountingFrames(rgb)
     est = focal.estimate_focal(frames, refs=12, max_pairs=60)
