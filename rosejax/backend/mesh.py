@@ -1,8 +1,9 @@
 """TSDF fusion of depth maps and marching cubes (scikit-image): a mesh of the static scene.
 
 The SLAM fuses the map's rendered depth at its keyframes; anything else that has depth maps,
-poses and intrinsics can call :func:`tsdf_fusion` too. Host-side numpy: the volume is a plain
-array and scikit-image's marching cubes runs on the CPU.
+poses and intrinsics can call :func:`tsdf_fusion` too. Host-side: the volume is a plain numpy
+array, fused by the native C kernel (OpenMP) or by the numpy loop that is its reference, and
+scikit-image's marching cubes runs on the CPU.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ DEFAULT_TRUNCATION_VOXELS: float = 4.0
 BOUNDS_MARGIN: float = 1.5
 #: refuse volumes larger than this many voxels (about 1.2 GB of float32 state)
 MAX_VOXELS: int = 100_000_000
-#: voxels fused at a time (each through every frame): bounds the per-frame temporaries (~60 bytes
+#: voxels the numpy reference fuses at a time (each through every frame): bounds the per-frame temporaries (~60 bytes
 #: a voxel) without changing the result. On teddy's 39 keyframes: 2^21 / 2^19 / 2^18 -> peak
 #: 388 / 240 / 225 MiB, 23.9 / 20.3 / 19.1 s (the smaller chunks stay in cache), the same mesh
 CHUNK_VOXELS: int = 1 << 18
