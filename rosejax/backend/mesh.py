@@ -8,8 +8,6 @@ scikit-image's marching cubes runs on the CPU.
 
 from __future__ import annotations
 
-import ctypes
-
 import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
@@ -36,12 +34,7 @@ def _native_fuse():
 
     if not native.available():
         return None
-    fn = getattr(native._LIB, "rj_tsdf_fuse", None)
-    if fn is not None and fn.argtypes is None:
-        p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
-        fn.argtypes = [p, i64, i64, i64, p, p, p, i64, i64, i64, p, f32, f32, p, p, p]
-        fn.restype = ctypes.c_int
-    return fn
+    return getattr(native._LIB, "rj_tsdf_fuse", None)  # its ctypes signature: native._load
 
 
 def _backproject(depth, K, c2w, stride=4):

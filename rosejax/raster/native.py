@@ -106,6 +106,9 @@ def _load() -> None:
     lib.rj_set_isa.argtypes = [ctypes.c_int]
     lib.rj_set_num_threads.argtypes = [ctypes.c_int]
     lib.rj_set_num_threads.restype = None
+    if hasattr(lib, "rj_tsdf_fuse"):  # rosejax.backend.mesh's fusion kernel
+        lib.rj_tsdf_fuse.argtypes = [p, i64, i64, i64, p, p, p, i64, i64, i64, p, f32, f32, p, p, p]
+        lib.rj_tsdf_fuse.restype = ctypes.c_int
     _LIB = lib
 
 
