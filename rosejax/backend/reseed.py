@@ -59,3 +59,32 @@ def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
     tol = np.log1p(tolerance)
     return ((depth > 0) & (map_depth > 0) & static
             & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
+
+
+def seeded_before(means: np.ndarray, w2c: np.ndarray, K: np.ndarray, depth: np.ndarray, stride: int,
+                  tolerance: float) -> np.ndarray:
+    """(H, W) bool: the pixels of ``depth`` (H, W; 0: none) whose stride x stride seed block (the
+    blocks of :func:`seed_from_depth`) already holds one of the points ``means`` (P, 3, world)
+    within ``tolerance`` (relative, in log depth) of the depth at the block's seed pixel. The
+    reseed seeds its keyframes one after another: a surface that an earlier keyframe seeded is
+    not seeded again by every keyframe that sees it."""
+    h, w = depth.shape
+    out = np.zeros((h, w), bool)
+    if len(means) == 0:
+        return out
+    p = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p[:, 2]
+    front = z > 1e-9
+    p, z = p[front], z[front]
+    u = K[0, 0] * p[:, 0] / z + K[0, 1] * p[:, 1] / z + K[0, 2]
+    v = K[1, 1] * p[:, 1] / z + K[1, 2]
+    # pixel centres at integers: the pixel is round(u), its block that // stride
+    bu, bv = np.floor((u + 0.5) / stride).astype(np.int64), np.floor((v + 0.5) / stride).astype(np.int64)
+    nbu, nbv = (w - stride // 2 + stride - 1) // stride, (h - stride // 2 + stride - 1) // stride
+    inside = (bu >= 0) & (bu < nbu) & (bv >= 0) & (bv < nbv)
+    bu, bv, z = bu[inside], bv[inside], z[inside]
+    su, sv = bu * stride + stride // 2, bv * stride + stride // 2  # the block's seed pixel
+    d = depth[sv, su]
+    near = (d > 0) & (np.abs(np.log(np.maximum(z, 1e-9) / np.maximum(d, 1e-9))) <= np.log1p(tolerance))
+    out[sv[near], su[near]] = True
+    return out

@@ -95,6 +95,9 @@ masks_rounds:             # the offline mask rounds' masks: `masks` with these k
 keyframes:                # the keyframe decision and the mapping ring
   flow_px: 10.0           # new keyframe when the median flow from the last one exceeds this
   max_gap: 30             # ... or after this many frames
+  blur_defer: 0.8         # a keyframe due by flow waits while the frame's sharpness is below this fraction of the
+                          # recent frames' median (a blurred keyframe biases its flows and depth), up to 1.5x flow_px
+                          # (0: off)
   ring_size: 8            # keyframes kept in the state for mapping (newest + random older ones)
 tracking:                 # photometric pose tracking (rosejax/core/tracking.py)
   every_frame: false      # photometric tracking of every frame (else: keyframes and PnP failures; see README)

@@ -178,6 +178,9 @@ class KeyframesSettings:
 
     flow_px: float = _f(10.0, "new keyframe when the median flow from the last one exceeds this")
     max_gap: int = _f(30, "... or after this many frames")
+    blur_defer: float = _f(0.8, "a keyframe due by flow waits while the frame's sharpness is below this fraction of "
+                                "the recent frames' median (a blurred keyframe biases its flows and depth), up to "
+                                "1.5x flow_px (0: off)")
     ring_size: int = _f(8, "keyframes kept in the state for mapping (newest + random older ones)")
 
 

@@ -32,6 +32,7 @@ def validate_config(cfg: dict) -> None:
     need(cfg["prior"]["depth"] in ("flow", "sensor", "files"), "prior.depth", "flow, sensor or files")
     need(cfg["keyframes"]["flow_px"] > 0, "keyframes.flow_px", "a positive number of pixels")
     need(cfg["keyframes"]["max_gap"] >= 1, "keyframes.max_gap", "an integer >= 1")
+    need(0 <= cfg["keyframes"]["blur_defer"] < 1, "keyframes.blur_defer", "a fraction in [0, 1) (0: off)")
     need(2 <= cfg["keyframes"]["ring_size"] <= 64, "keyframes.ring_size", "an integer in 2..64")
     need(cfg["mapping"]["iters"] >= 0 and cfg["mapping"]["init_iters"] >= 0, "mapping.iters", "iterations >= 0")
     need(1 <= cfg["mapping"]["seed_stride"] <= 64, "mapping.seed_stride", "an integer in 1..64")

@@ -135,7 +135,11 @@ class StepParams:
         return {f.name: getattr(self, f"lr_{f.name}") for f in dataclasses.fields(Gaussians)}
 
     def level_capacity(self, factor: int) -> int:
-        return max(1 << 12, 1 << int(np.ceil(np.log2(max(self.capacity / factor**2, 1)))))
+        """The intersection buffer of a render at 1/factor of the working size: the full one.
+        Intersections do not shrink with the area (a Gaussian covers at least one 16-px tile at
+        any scale): teddy's map needs 0.55x the full count at 1/2 and 0.41x at 1/4, not 1/4 and
+        1/16, and a buffer's size costs nothing measurable (the C kernel walks the count)."""
+        return self.capacity
 
 
 class StepInputs(eqx.Module):

@@ -101,6 +101,14 @@ def texture(rgb: np.ndarray) -> Texture:
     return Texture(float(g.std()), float(np.mean(np.abs(lap))))
 
 
+def blurred(tex: Texture, history: tuple[float, ...], fraction: float) -> bool:
+    """Whether the frame is blurrier than ``fraction`` of the recent tracked frames' median
+    sharpness (``history``; False without enough of it, or with fraction 0)."""
+    if fraction <= 0 or len(history) < SHARPNESS_MIN_HISTORY:
+        return False
+    return tex.sharpness < fraction * float(np.median(history))
+
+
 def textureless(tex: Texture, history: tuple[float, ...], min_contrast: float, min_sharpness: float) -> str | None:
     """Why a frame cannot be tracked for want of texture (None: it has enough). ``history``: the
     sharpness of the recent tracked frames."""

@@ -13,7 +13,7 @@ import numpy as np
 from rosejax.backend.carving import in_free_space
 from rosejax.backend.fill import fill_frames
 from rosejax.backend.refine import VIEW_DTYPES, Views, compact_view, refine_global
-from rosejax.backend.reseed import depth_is_off, seed_from_depth
+from rosejax.backend.reseed import depth_is_off, seed_from_depth, seeded_before
 from rosejax.backend.rounds import remask_with_map
 from rosejax.backend.views import map_views
 from rosejax.core.state import GaussianPool, add_gaussians
@@ -342,7 +342,7 @@ def wide_seeds(ctx: Context, s: RunState):
     Kf = np.asarray(s.camera.K, np.float64)
     poses = {k: s.poses.c2w[k] for k in s.keyframes.frames}
     fdim = s.pool.gaussians.features.shape[1]
-    seeds, used, observed = [], 0, []
+    seeds, used, observed, seeded = [], 0, [], []
     carve, tol = float(r["reseed_carve"]), float(r["reseed_depth_diff"])
     for k, w2c_k, d_map, _ in map_views(s.keyframes.frames, poses, s.pool, s.camera):
         others = {j: c for j, c in poses.items() if j != k}
@@ -360,12 +360,16 @@ def wide_seeds(ctx: Context, s: RunState):
         if carve > 0:
             observed.append((w2c_k, np.where(static_k, d_wide, 0.0)))
         off = depth_is_off(d_wide, d_map, static_k, tol)
+        stride = int(ctx.cfg["mapping"]["seed_stride"])
+        if seeded:  # a surface an earlier keyframe of this reseed seeded is not seeded again
+            off &= ~seeded_before(np.concatenate(seeded), w2c_k, Kf, d_wide, stride, tol)
         if not off.any():
             continue
         # the final fit has no feature term: the new Gaussians take their pixel's semantic features
         z = encoded_features(ctx, s, k, rgb_k)
-        g = seed_from_depth(rgb_k[None], d_wide[None], ~off[None], poses[k][None], Kf,
-                            int(ctx.cfg["mapping"]["seed_stride"]), fdim, None if z is None else z[None])
+        g = seed_from_depth(rgb_k[None], d_wide[None], ~off[None], poses[k][None], Kf, stride, fdim,
+                            None if z is None else z[None])
         if g.count:
             seeds.append((k, g))
+            seeded.append(np.asarray(g.means, np.float64))
     return seeds, used, observed

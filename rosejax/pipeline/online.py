@@ -49,6 +49,8 @@ LOSS_MIN_HISTORY: int = 10
 #: a PnP that holds with fewer inliers than this makes the frame a keyframe (keyframe_due; twice the
 #: fewest PnP accepts: the margin before the next frame's PnP fails)
 WEAK_TRACKING_INLIERS: int = 2 * frontend.PNP_MIN_INLIERS
+#: a blurred frame (keyframes.blur_defer) becomes a keyframe by flow only beyond this x flow_px
+BLUR_FLOW_LIMIT: float = 1.5
 #: online free-space carving: a keyframe carves with its pixels of at least this pseudo-depth
 #: confidence (static ones only; a property of the depth filter's confidence scale) ...
 CARVE_MIN_CONFIDENCE: float = 0.5
@@ -97,6 +99,7 @@ def run_step(ctx: Context, s: RunState, inputs: StepInputs, keyframe: bool) -> t
             raise InputError(f"frame {int(inputs.frame_id)}: more than {MAX_CAPACITY} Gaussian-tile intersections; "
                              "lower data.size or raise mapping.seed_stride")
         capacity *= 2
+        ctx.log(f"frame {int(inputs.frame_id)}: intersection buffer doubled to {capacity}, step redone")
 
 
 def step_params_at(ctx: Context, capacity: int) -> StepParams:
@@ -263,15 +266,8 @@ def motion_mask(ctx: Context, s: RunState, t: int, rgb: np.ndarray, w2c_guess) -
     with ctx.log.stage("mask_online", "mask"):
         d_map = c_map = None
         if ctx.mcfg.enabled and int(jnp.sum(s.pool.active)) > 0:
-            # at masks.map_scale of the working size (the masker resizes it): the intersection
-            # buffer shrinks with the area, so does the render's cost
-            cam_mask = mask_camera(s.camera, ctx.mcfg)
-            cap = capacity_for(int(s.capacity * (cam_mask.width / s.camera.width) ** 2))
-            w2c = jnp.asarray(w2c_guess, jnp.float32)
-            d_map, c_map, over = map_view(s.pool, w2c, cam_mask, cap)
-            if bool(over):
-                d_map, c_map, _ = map_view(s.pool, w2c, cam_mask, s.capacity)
-            d_map, c_map = np.asarray(d_map), np.asarray(c_map).astype(np.uint8)
+            # at masks.map_scale of the working size (the masker resizes it)
+            d_map, c_map = map_render(ctx, s, w2c_guess, mask_camera(s.camera, ctx.mcfg))
         person = ctx.person(rgb) if ctx.person is not None else None
         res = s.masker(t, rgb, w2c_guess, d_map, c_map, person)
     res.stats["ms"] = ctx.log.frame_ms["mask"][-1]
@@ -325,16 +321,21 @@ def pose_guess(ctx: Context, s: RunState, t: int, rgb: np.ndarray):
     return fl, guess, guess.T_rt @ invert(f.kf_pose)
 
 
-def keyframe_due(ctx: Context, kf: int, t: int, fl, pnp_ok: bool, inliers: int | None = None) -> bool:
+def keyframe_due(ctx: Context, kf: int, t: int, fl, pnp_ok: bool, inliers: int | None = None,
+                 blurred: bool = False) -> bool:
     """The keyframe policy: frame t becomes a keyframe when the median flow from keyframe ``kf``
     exceeds keyframes.flow_px (at REFERENCE_WIDTH), after keyframes.max_gap frames, when PnP
     failed, and at the last frame; with reloc.enabled also when PnP held with fewer than
     WEAK_TRACKING_INLIERS ``inliers`` (the keyframe's depth is running out: a relocalised keyframe
     holds the map's depth only where its render agrees with the frame; without a new keyframe the
-    next frames' PnP fails on it)."""
+    next frames' PnP fails on it). A ``blurred`` frame (keyframes.blur_defer) is due by flow only
+    beyond BLUR_FLOW_LIMIT x flow_px: its flows to the frames around it are biased along the
+    blur (tum_fr3_teddy's keyframe 114, at 0.70x the recent sharpness, put frame 116 10 cm off
+    after the bundle adjustment), so the next, sharper frame takes its place."""
     kc = ctx.cfg["keyframes"]
     weak = inliers is not None and pnp_ok and inliers < WEAK_TRACKING_INLIERS and reloc_settings(ctx)["enabled"]
-    return (frontend.median_flow(fl) > kc["flow_px"] * ctx.px or t - kf >= kc["max_gap"] or not pnp_ok
+    flow_px = kc["flow_px"] * ctx.px * (BLUR_FLOW_LIMIT if blurred else 1.0)
+    return (frontend.median_flow(fl) > flow_px or t - kf >= kc["max_gap"] or not pnp_ok
             or t == ctx.n - 1 or weak)
 
 
@@ -407,9 +408,8 @@ def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
     if rgb is None:
         return s
     rc = reloc_settings(ctx)
-    tex = None
+    tex = reloc.texture(rgb)
     if rc["enabled"]:
-        tex = reloc.texture(rgb)
         why = reloc.textureless(tex, s.front.sharpness, rc["min_contrast"], rc["min_sharpness"])
         if why is not None:
             return lose_frame(ctx, s, t, why)
@@ -430,8 +430,9 @@ def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
                 + " and making it a keyframe")
     s, mask_t = motion_mask(ctx, s, t, rgb, w2c_guess)
     static_t = (~mask_t).astype(np.float32)
+    blurred = reloc.blurred(tex, s.front.sharpness, ctx.cfg["keyframes"]["blur_defer"])
     depth_t, weight_t = keyframe_depth(ctx, s, t, fl, guess, keyframe_due(ctx, s.front.kf, t, fl, guess.ok,
-                                                                          guess.inliers))
+                                                                          guess.inliers, blurred))
     if depth_t is not None and verdict is not None and ctx.mode == "monocular":
         # the flow that failed PnP carries little depth: the map's, where it is the better known
         # (else the next frames' PnP fails on this keyframe too, and so on)
@@ -449,8 +450,7 @@ def process_frame(ctx: Context, s: RunState, t: int) -> RunState:
     poses = s.poses.with_frame(t, w2c_t, t if is_kf else front.kf, front.kf_pose)
     if is_kf:
         front = dataclasses.replace(front, kf=t, kf_pose=poses.c2w[t], kf_depth=depth_t, kf_weight=weight_t)
-    if tex is not None:
-        front = dataclasses.replace(front, sharpness=(front.sharpness + (tex.sharpness,))[-reloc.SHARPNESS_WINDOW:])
+    front = dataclasses.replace(front, sharpness=(front.sharpness + (tex.sharpness,))[-reloc.SHARPNESS_WINDOW:])
     s = dataclasses.replace(s, poses=poses, front=dataclasses.replace(front, prev=(front.prev + (t,))[-2:]))
     if ctx.progress is not None:
         ctx.progress(t, ctx.n, dict(loss=loss, keyframes=len(s.keyframes), gaussians=int(out.n_active)))
@@ -470,8 +470,9 @@ def reloc_settings(ctx: Context) -> dict:
 
 
 def map_render(ctx: Context, s: RunState, w2c: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """The static map's depth (0: transparent) and colour (uint8) at a pose, for ``camera``."""
-    cap = capacity_for(int(s.capacity * (camera.width / s.camera.width) ** 2))
+    """The static map's depth (0: transparent) and colour (uint8) at a pose, for ``camera``
+    (smaller than the working size or not: the run's buffer, see StepParams.level_capacity)."""
+    cap = s.capacity
     T = jnp.asarray(w2c, jnp.float32)
     while True:
         d, c, over = map_view(s.pool, T, camera, cap)

@@ -183,6 +183,35 @@ def test_reseeding_seeds_only_where_the_map_depth_is_off_and_on_the_new_depth():
     assert none.count == 0
 
 
+def test_a_surface_an_earlier_keyframe_seeded_is_not_seeded_again():
+    from rosejax.backend.reseed import seeded_before
+
+    h, w, stride = 24, 32, 2
+    K = np.array([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]])
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    depth = np.full((h, w), 4.0, np.float32)
+    invalid = np.zeros((h, w), bool)
+    invalid[:, w // 2 :] = True  # keyframe a seeds its left half only
+    c2w_a = np.eye(4)
+    g = seed_from_depth(rgb[None], depth[None], invalid[None], c2w_a[None], K, stride)
+    means = np.asarray(g.means, np.float64)
+    grid = np.zeros((h, w), bool)
+    grid[stride // 2 :: stride, stride // 2 :: stride] = True
+    # seen again from a's pose: exactly the seed pixels of the left half
+    same = seeded_before(means, np.linalg.inv(c2w_a), K, depth, stride, 0.3)
+    np.testing.assert_array_equal(same, grid & ~invalid)
+    # from keyframe b, half a pixel block to the right: the same surface, now in b's other blocks
+    c2w_b = np.eye(4)
+    c2w_b[:3, 3] = [stride * 4.0 / K[0, 0] * 3, 0.0, 0.0]  # 3 blocks at depth 4
+    moved = seeded_before(means, np.linalg.inv(c2w_b), K, depth, stride, 0.3)
+    cols = np.flatnonzero(moved.any(0))
+    assert cols.min() == stride // 2 and cols.max() == w // 2 - 1 - 3 * stride - (1 - stride // 2)
+    assert moved.sum() == (grid & ~invalid).sum() - 3 * len(range(stride // 2, h, stride))
+    # a surface at another depth there is not covered by them; nor is anything without points
+    assert not seeded_before(means, np.linalg.inv(c2w_a), K, np.full((h, w), 8.0, np.float32), stride, 0.3).any()
+    assert not seeded_before(np.zeros((0, 3)), np.eye(4), K, depth, stride, 0.3).any()
+
+
 def test_space_carving_removes_what_lies_in_front_of_the_observed_surface():
     from rosejax.backend.carving import in_free_space, in_free_space_reference
 

@@ -106,3 +106,13 @@ def test_absurd_settings_are_refused():
     reloc.check_settings(good)
     with pytest.raises(InputError, match="reloc.min_zncc"):
         reloc.check_settings({**good, "min_zncc": 2.0})
+
+
+def test_a_mildly_blurred_frame_is_blurred_but_not_textureless(room):
+    history = tuple(reloc.texture(room.rgb[i]).sharpness for i in range(10))
+    soft = cv2.GaussianBlur(room.rgb[20], (0, 0), 1.0)
+    assert reloc.textureless(reloc.texture(soft), history, 2.0, 0.2) is None
+    assert reloc.blurred(reloc.texture(soft), history, 0.8)
+    assert not reloc.blurred(reloc.texture(room.rgb[20]), history, 0.8)
+    assert not reloc.blurred(reloc.texture(soft), history, 0.0)  # off
+    assert not reloc.blurred(reloc.texture(soft), history[:3], 0.8)  # too little history
