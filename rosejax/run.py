@@ -248,7 +248,9 @@ def main(argv=None) -> int:
     heap.limit_arenas()  # before JAX and onnxruntime start their threads
     from rosejax import xla_cache
 
-    xla_cache.enable()  # compiled programs from the last run on this host (ROSEJAX_XLA_CACHE=0: off)
+    # compiled programs from the last run on this host (ROSEJAX_XLA_CACHE=0: off); with them on
+    # disk, the back end drops each stage's programs from memory before the next (heap.release_compiled)
+    cached = xla_cache.enable() is not None
     if args.viz:  # before the run, not after it: a missing extra is one line, at once
         from rosejax.viz import require_rerun
 
@@ -291,7 +293,8 @@ def main(argv=None) -> int:
         update, close = _progress_bar(not args.quiet and sys.stderr.isatty())
         with checkpoint.StopSignals(log) as ckpt.stop:
             try:
-                result = run_slam(seq, cfg, log=log, progress=update, record=args.record, checkpoints=ckpt)
+                result = run_slam(seq, cfg, log=log, progress=update, record=args.record, checkpoints=ckpt,
+                                  release_compiled=cached)
             except checkpoint.Stopped as stop:
                 close()
                 again = "python -m rosejax.run " + shlex.join([a for a in (sys.argv[1:] if argv is None else argv)

@@ -19,11 +19,14 @@ from rosejax.pipeline.outputs import RunResult, run_result
 from rosejax.pipeline.replay import backend_stages, run_stage
 
 
-def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, checkpoints=None) -> RunResult:
+def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, checkpoints=None,
+             release_compiled: bool = False) -> RunResult:
     """The whole job on an opened sequence. ``progress(i, n, info)`` is called after every frame;
     ``record``: a folder where each back-end stage's input state is saved (``<stage>.pkl``);
     ``checkpoints``: a Checkpointer (its ``resume``: the checkpoint to continue from). A stop
-    request -> :class:`rosejax.pipeline.checkpoint.Stopped` once the state is checkpointed."""
+    request -> :class:`rosejax.pipeline.checkpoint.Stopped` once the state is checkpointed.
+    ``release_compiled``: JAX's compiled programs are dropped before each back-end stage
+    (:func:`rosejax.heap.release_compiled`: less memory, it empties the caller's caches too)."""
     ctx = build_context(seq, cfg, log=log, progress=progress, record=record)
     ck = checkpoints
     if ck is not None and ck.resume is not None:
@@ -49,6 +52,8 @@ def run_slam(seq: Sequence, cfg: dict, log=print, progress=None, record=None, ch
         name, args = stages[k]
         if ck is not None:  # ("result" only renders: no periodic checkpoint before it)
             ck.boundary(ctx, s, ctx.n, k, periodic=name != "result")
+        if release_compiled:
+            heap.release_compiled()
         s = run_stage(ctx, name, s, *args)
         heap.trim()
     return run_result(ctx, s)

@@ -31,3 +31,37 @@ def test_trim_hands_back_the_holes_that_free_leaves():
 def test_a_platform_without_glibc_does_nothing(monkeypatch):
     monkeypatch.setattr(sys, "platform", "darwin")
     assert heap._glibc() is None and not heap.trim() and not heap.limit_arenas()
+
+
+def test_release_compiled_drops_the_compiled_programs_and_keeps_the_results():
+    import logging
+
+    import jax
+    import jax.numpy as jnp
+
+    compiles = []
+
+    class Count(logging.Handler):
+        def emit(self, record):
+            if "Finished XLA compilation" in record.getMessage():
+                compiles.append(record)
+
+    logger, handler = logging.getLogger("jax"), Count()
+    logger.addHandler(handler)
+    old_level = logger.level
+    logger.setLevel(logging.DEBUG)
+    try:
+        with jax.log_compiles(True):
+            f = jax.jit(lambda x: jnp.sin(x) * 2.0 + x)
+            x = jnp.arange(5.0)
+            before = f(x)
+            f(x)
+            n = len(compiles)
+            assert n >= 1  # compiled once, then cached
+            heap.release_compiled()
+            again = f(x)
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+    assert len(compiles) > n  # the program was dropped: compiled again
+    assert (again == before).all()
