@@ -59,4 +59,3 @@ def release_compiled() -> None:
 
     jax.clear_caches()
     trim()
-
