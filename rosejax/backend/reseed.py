@@ -56,9 +56,12 @@ def depth_is_off(depth, map_depth, static, tolerance: float) -> np.ndarray:
     """(H, W) bool: static pixels (``static`` (H, W) bool) where the map's surface ``map_depth``
     (H, W; 0: the map is transparent) is further than ``tolerance`` (relative, in log depth) from
     ``depth`` (H, W; 0: none)."""
-    tol = np.log1p(tolerance)
-    return ((depth > 0) & (map_depth > 0) & static
-            & (np.abs(np.log(np.maximum(map_depth, 1e-9) / np.maximum(depth, 1e-9))) > tol))
+    return (depth > 0) & (map_depth > 0) & static & ~_within(map_depth, depth, tolerance)
+
+
+def _within(a, b, tolerance: float):
+    """Whether depths ``a`` are within ``tolerance`` (relative, in log depth) of depths ``b``."""
+    return np.abs(np.log(np.maximum(a, 1e-9) / np.maximum(b, 1e-9))) <= np.log1p(tolerance)
 
 
 def seeded_before(means: np.ndarray, w2c: np.ndarray, K: np.ndarray, depth: np.ndarray, stride: int,
@@ -85,6 +88,6 @@ def seeded_before(means: np.ndarray, w2c: np.ndarray, K: np.ndarray, depth: np.n
     bu, bv, z = bu[inside], bv[inside], z[inside]
     su, sv = bu * stride + stride // 2, bv * stride + stride // 2  # the block's seed pixel
     d = depth[sv, su]
-    near = (d > 0) & (np.abs(np.log(np.maximum(z, 1e-9) / np.maximum(d, 1e-9))) <= np.log1p(tolerance))
+    near = (d > 0) & _within(z, d, tolerance)
     out[sv[near], su[near]] = True
     return out

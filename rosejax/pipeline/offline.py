@@ -344,6 +344,7 @@ def wide_seeds(ctx: Context, s: RunState):
     fdim = s.pool.gaussians.features.shape[1]
     seeds, used, observed, seeded = [], 0, [], []
     carve, tol = float(r["reseed_carve"]), float(r["reseed_depth_diff"])
+    stride = int(ctx.cfg["mapping"]["seed_stride"])
     for k, w2c_k, d_map, _ in map_views(s.keyframes.frames, poses, s.pool, s.camera):
         others = {j: c for j, c in poses.items() if j != k}
         nearest = min(float(np.linalg.norm((w2c_k @ c)[:3, 3])) for c in others.values())
@@ -360,7 +361,6 @@ def wide_seeds(ctx: Context, s: RunState):
         if carve > 0:
             observed.append((w2c_k, np.where(static_k, d_wide, 0.0)))
         off = depth_is_off(d_wide, d_map, static_k, tol)
-        stride = int(ctx.cfg["mapping"]["seed_stride"])
         if seeded:  # a surface an earlier keyframe of this reseed seeded is not seeded again
             off &= ~seeded_before(np.concatenate(seeded), w2c_k, Kf, d_wide, stride, tol)
         if not off.any():
