@@ -146,6 +146,31 @@ def test_optimistix_solution_matches_scipy_least_squares():
 
 
 @pytest.mark.compiled
+def test_chunked_normal_equations_equal_the_dense_jacobian():
+    """The per-star blocks, formed BA_STAR_CHUNK stars at a time with a remainder, assemble to
+    J^T W J and J^T W r of the whole problem's dense Jacobian (the slow reference)."""
+    import jax
+    import jax.numpy as jnp
+
+    n_frames = ba.BA_STAR_CHUNK + 7  # one full chunk and a partial one
+    stars, K, truth = synthetic_keyframes(n_frames=n_frames, n_points=30, noise_px=0.5, outliers=0.05, seed=8)
+    prob, x0, _ = _solve_problem(stars, K, _perturbed_start(truth, seed=9))
+    assert prob.pts.shape[0] > ba.BA_STAR_CHUNK
+    with jax.enable_x64(True):
+        x = jnp.asarray(x0) + 1e-3 * jnp.asarray(np.random.default_rng(10).standard_normal(x0.shape))
+        c = jnp.asarray(1.0, jnp.float64)
+        cost, H, g = ba._ne_jit(x, prob, prob.mask, c)
+        r = ba.residuals(x, prob).reshape(-1)
+        J = jax.jacfwd(lambda v: ba.residuals(v, prob).reshape(-1))(x)
+        r2 = np.sum(np.asarray(r).reshape(-1, 2) ** 2, 1)
+        w = np.repeat(1.0 / np.sqrt(1.0 + r2), 2)
+        J, r = np.asarray(J), np.asarray(r)
+        np.testing.assert_allclose(np.asarray(H), J.T @ (w[:, None] * J), rtol=1e-9, atol=1e-9 * np.abs(H).max())
+        np.testing.assert_allclose(np.asarray(g), J.T @ (w * r), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+        np.testing.assert_allclose(float(cost), np.sum(2.0 * (np.sqrt(1.0 + r2) - 1.0)), rtol=1e-12)
+
+
+@pytest.mark.compiled
 def test_minimum_moves_continuously_with_float_noise():
     import dataclasses
 
