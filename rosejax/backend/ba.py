@@ -76,8 +76,8 @@ BA_LAMBDA0: float = 1e-3
 #: Cholesky factor: keeps it positive definite in directions no residual constrains. Fixed: a
 #: numerical floor, 1e-12 of the diagonal
 BA_JITTER: float = 1e-9
-#: stars whose normal-equation blocks are formed at once (the rest wait in a loop). Fixed: a bound
-#: on the temporaries (~11 MiB a star at 5 views of 400 points), not a tuning
+#: at most this many stars' normal-equation blocks are formed at once (the others in a loop). Fixed:
+#: a bound on the temporaries (~11 MiB a star at 5 views of 400 points), not a tuning
 BA_STAR_CHUNK: int = 16
 #: Gauss-Newton steps of the closed-form per-point inverse depth. Fixed: the linear start is
 #: already close; two steps reach the reprojection optimum well below the flow noise
@@ -405,9 +405,9 @@ def residuals(x, prob: BaProblem, mask=None):
 def _normal_equations(x, prob: BaProblem, mask, c):
     """(soft-L1 cost, H = J^T W J (P, P), g = J^T W r (P,)) over all parameters.
 
-    The stars' blocks are made BA_STAR_CHUNK at a time: the forward-mode Jacobian carries 7 + 6 V
-    tangents through every (V, N, 3) intermediate, about 11 MiB a star at V = 5, N = 400, so all
-    stars at once took 2.0 GB of temporaries at 184 keyframes."""
+    The stars' blocks are made in chunks of at most BA_STAR_CHUNK stars: the forward-mode Jacobian
+    carries 7 + 6 V tangents through every (V, N, 3) intermediate, about 11 MiB a star at V = 5,
+    N = 400, so all stars at once took 2.0 GB of temporaries at 184 keyframes (now 93 MiB)."""
     args = _star_args(x, prob, mask)
     batched = [i for i, ax in enumerate(_AXES[:-1]) if ax == 0]
     shared = {i: a for i, a in enumerate(args) if i not in batched}
@@ -416,7 +416,11 @@ def _normal_equations(x, prob: BaProblem, mask, c):
         full = [shared[i] if i in shared else star[batched.index(i)] for i in range(len(args))]
         return _star_blocks(*full, c)
 
-    cost, Hs, gs = jax.lax.map(blocks, tuple(args[i] for i in batched), batch_size=BA_STAR_CHUNK)
+    S = prob.view_nodes.shape[0]
+    # the largest chunk up to BA_STAR_CHUNK that divides S (a multiple of STAR_BUCKET): no
+    # remainder, whose second copy of the loop body doubled the compile time
+    chunk = max(d for d in range(1, min(BA_STAR_CHUNK, S) + 1) if S % d == 0)
+    cost, Hs, gs = jax.lax.map(blocks, tuple(args[i] for i in batched), batch_size=chunk)
     S, V = prob.view_nodes.shape
     node_cols = lambda n: 1 + 6 * n[..., None] + jnp.arange(6)  # noqa: E731
     cols = jnp.concatenate([jnp.zeros((S, 1), prob.ref_node.dtype), node_cols(prob.ref_node),

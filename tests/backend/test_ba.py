@@ -147,12 +147,12 @@ def test_optimistix_solution_matches_scipy_least_squares():
 
 @pytest.mark.compiled
 def test_chunked_normal_equations_equal_the_dense_jacobian():
-    """The per-star blocks, formed BA_STAR_CHUNK stars at a time with a remainder, assemble to
-    J^T W J and J^T W r of the whole problem's dense Jacobian (the slow reference)."""
+    """The per-star blocks, formed in chunks of stars, assemble to J^T W J and J^T W r of the
+    whole problem's dense Jacobian (the slow reference)."""
     import jax
     import jax.numpy as jnp
 
-    n_frames = ba.BA_STAR_CHUNK + 7  # one full chunk and a partial one
+    n_frames = ba.BA_STAR_CHUNK + 7  # more stars than one chunk holds
     stars, K, truth = synthetic_keyframes(n_frames=n_frames, n_points=30, noise_px=0.5, outliers=0.05, seed=8)
     prob, x0, _ = _solve_problem(stars, K, _perturbed_start(truth, seed=9))
     assert prob.pts.shape[0] > ba.BA_STAR_CHUNK
