@@ -416,12 +416,11 @@ def _normal_equations(x, prob: BaProblem, mask, c):
         full = [shared[i] if i in shared else star[batched.index(i)] for i in range(len(args))]
         return _star_blocks(*full, c)
 
-    S = prob.view_nodes.shape[0]
+    S, V = prob.view_nodes.shape
     # the largest chunk up to BA_STAR_CHUNK that divides S (a multiple of STAR_BUCKET): no
     # remainder, whose second copy of the loop body doubled the compile time
     chunk = max(d for d in range(1, min(BA_STAR_CHUNK, S) + 1) if S % d == 0)
     cost, Hs, gs = jax.lax.map(blocks, tuple(args[i] for i in batched), batch_size=chunk)
-    S, V = prob.view_nodes.shape
     node_cols = lambda n: 1 + 6 * n[..., None] + jnp.arange(6)  # noqa: E731
     cols = jnp.concatenate([jnp.zeros((S, 1), prob.ref_node.dtype), node_cols(prob.ref_node),
                             node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)  # (S, 7 + 6 V)
