@@ -408,19 +408,12 @@ def _normal_equations(x, prob: BaProblem, mask, c):
     The stars' blocks are made in chunks of at most BA_STAR_CHUNK stars: the forward-mode Jacobian
     carries 7 + 6 V tangents through every (V, N, 3) intermediate, about 11 MiB a star at V = 5,
     N = 400, so all stars at once took 2.0 GB of temporaries at 184 keyframes (now 93 MiB)."""
-    args = _star_args(x, prob, mask)
-    batched = [i for i, ax in enumerate(_AXES[:-1]) if ax == 0]
-    shared = {i: a for i, a in enumerate(args) if i not in batched}
-
-    def blocks(star):
-        full = [shared[i] if i in shared else star[batched.index(i)] for i in range(len(args))]
-        return _star_blocks(*full, c)
-
+    log_f, *per_star, pp = _star_args(x, prob, mask)  # log f and pp shared, the rest per star
     S, V = prob.view_nodes.shape
     # the largest chunk up to BA_STAR_CHUNK that divides S (a multiple of STAR_BUCKET): no
     # remainder, whose second copy of the loop body doubled the compile time
     chunk = max(d for d in range(1, min(BA_STAR_CHUNK, S) + 1) if S % d == 0)
-    cost, Hs, gs = jax.lax.map(blocks, tuple(args[i] for i in batched), batch_size=chunk)
+    cost, Hs, gs = jax.lax.map(lambda star: _star_blocks(log_f, *star, pp, c), tuple(per_star), batch_size=chunk)
     node_cols = lambda n: 1 + 6 * n[..., None] + jnp.arange(6)  # noqa: E731
     cols = jnp.concatenate([jnp.zeros((S, 1), prob.ref_node.dtype), node_cols(prob.ref_node),
                             node_cols(prob.view_nodes).reshape(S, 6 * V)], axis=1)  # (S, 7 + 6 V)
