@@ -27,6 +27,7 @@ global mask of Eq. 6. ``sqrt(d)`` is the distance in pixels, for thresholds stat
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -144,16 +145,54 @@ def fit_fundamental(pts0: np.ndarray, pts1: np.ndarray, *, method: int = DEFAULT
     return F, mask.ravel().astype(bool)
 
 
+class FundamentalMemo:
+    """:func:`fit_fundamental` remembered by its exact inputs (the point pairs' bytes and the
+    settings), failures included: a pure cache, so a hit returns what the fit would. The mask
+    rounds fit F again to the flows of the same frame pairs (the images do not change between
+    rounds): about 13 ms a frame per pass. Bounded: the oldest entries go first beyond
+    ``max_entries`` (about 200 bytes each)."""
+
+    def __init__(self, max_entries: int = 1 << 16):
+        self.max_entries = int(max_entries)
+        self._fits: dict[bytes, tuple[np.ndarray, np.ndarray] | str] = {}
+        self.hits = self.misses = 0
+
+    def fit(self, pts0: np.ndarray, pts1: np.ndarray, *, method: int = DEFAULT_METHOD,
+            threshold: float = RANSAC_THRESHOLD_PX, seed: int = RNG_SEED) -> tuple[np.ndarray, np.ndarray]:
+        """fit_fundamental(pts0, pts1, ...) -> (F, inliers), from memory when these exact inputs
+        were fitted before (copies: a caller may change them)."""
+        p0, p1 = np.ascontiguousarray(pts0, np.float64), np.ascontiguousarray(pts1, np.float64)
+        key = hashlib.blake2b(p0.tobytes() + p1.tobytes() + repr((p0.shape, method, float(threshold), seed)).encode(),
+                              digest_size=20).digest()
+        got = self._fits.get(key)
+        if got is None:
+            self.misses += 1
+            try:
+                got = fit_fundamental(p0, p1, method=method, threshold=threshold, seed=seed)
+            except InputError as err:
+                got = str(err)
+            self._fits[key] = got
+            if len(self._fits) > self.max_entries:
+                self._fits.pop(next(iter(self._fits)))
+        else:
+            self.hits += 1
+        if isinstance(got, str):
+            raise InputError(got)
+        return got[0].copy(), got[1].copy()
+
+
 def estimate_fundamental(flow: np.ndarray, confidence: np.ndarray | None = None, *,
                          step: int | None = None, min_confidence: float = 0.0,
                          max_points: int = MAX_POINTS, method: int = DEFAULT_METHOD,
                          threshold: float = RANSAC_THRESHOLD_PX, seed: int = RNG_SEED,
-                         ) -> FundamentalResult:
-    """F of the dominant motion of a flow field: grid-sampled confident correspondences + USAC."""
+                         memo: FundamentalMemo | None = None) -> FundamentalResult:
+    """F of the dominant motion of a flow field: grid-sampled confident correspondences + USAC
+    (through ``memo`` when given)."""
     pts0, pts1, w = sample_correspondences(flow, confidence, step=step,
                                            min_confidence=min_confidence, max_points=max_points,
                                            seed=seed)
-    F, inl = fit_fundamental(pts0, pts1, method=method, threshold=threshold, seed=seed)
+    fit = fit_fundamental if memo is None else memo.fit
+    F, inl = fit(pts0, pts1, method=method, threshold=threshold, seed=seed)
     return FundamentalResult(F, pts0, pts1, inl, w)
 
 

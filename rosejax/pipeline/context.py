@@ -20,6 +20,7 @@ from rosejax.core.step import StepParams
 from rosejax.errors import InputError
 from rosejax.frontend import flow as flowmod
 from rosejax.frontend.masks import MaskConfig
+from rosejax.geometry.epipolar import FundamentalMemo
 from rosejax.io import Sequence
 from rosejax.io.images import read_depth
 
@@ -128,11 +129,19 @@ class Context:
     #: non-keyframe images of the refinement views, decoded once for all the refinements (the
     #: frame cache is bounded)
     _views: dict = field(default_factory=dict)
+    #: the F fits of the masks' flows, remembered for the mask rounds (a pure cache)
+    fits: FundamentalMemo = field(default_factory=FundamentalMemo)
 
     def view_rgb(self, t: int) -> np.ndarray | None:
         if t not in self._views:
             self._views[t] = self.cache.rgb(t)
         return self._views[t]
+
+    def held_rgb(self, t: int) -> np.ndarray | None:
+        """Frame t at the working size: the refinement views' decoded image when they hold it
+        (the mask rounds read every frame again), else from the frame cache."""
+        rgb = self._views.get(t)
+        return self.cache.rgb(t) if rgb is None else rgb
 
     @property
     def n(self) -> int:

@@ -240,8 +240,8 @@ def mask_round(ctx: Context, s: RunState, r: int) -> RunState:
     t0 = time.perf_counter()
     with ctx.log.stage("remask"):
         mcfg = dataclasses.replace(ctx.mcfg_rounds, map_veto=round_veto(ctx, r))
-        new = remask_with_map(s.poses.tracked(), ctx.cache.rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg,
-                               ctx.person)
+        new = remask_with_map(s.poses.tracked(), ctx.held_rgb, s.poses.c2w, s.keyframes.frames, s.pool, s.camera, mcfg,
+                               ctx.person, ctx.fits)
         n_before = int(jnp.sum(s.pool.active))
         kf_new = {k: new[k] for k in s.keyframes.frames if k in new}
         keep = seen_static_elsewhere(ctx, s, new)

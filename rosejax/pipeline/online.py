@@ -269,7 +269,7 @@ def motion_mask(ctx: Context, s: RunState, t: int, rgb: np.ndarray, w2c_guess) -
             # at masks.map_scale of the working size (the masker resizes it)
             d_map, c_map = map_render(ctx, s, w2c_guess, mask_camera(s.camera, ctx.mcfg))
         person = ctx.person(rgb) if ctx.person is not None else None
-        res = s.masker(t, rgb, w2c_guess, d_map, c_map, person)
+        res = s.masker(t, rgb, w2c_guess, d_map, c_map, person, fits=ctx.fits)
     res.stats["ms"] = ctx.log.frame_ms["mask"][-1]
     s = dataclasses.replace(s, mask_log=s.mask_log + (dict(frame=t, **res.stats),))
     if res.changed:

@@ -613,6 +613,7 @@ def test_remask_with_a_static_map_finds_the_walker():
     from rosejax.backend.rounds import remask_with_map
     from rosejax.core.state import add_gaussians, empty_pool
     from rosejax.core.types import Camera
+    from rosejax.geometry.epipolar import FundamentalMemo
 
     n = 18
     seq = generate("walker", frames=n, size=(128, 96))
@@ -627,8 +628,16 @@ def test_remask_with_a_static_map_finds_the_walker():
     # (IoU 0.50 / 0.51); with these 0.037 / 0.030 (IoU 0.59 / 0.60)
     rounds = masks.MaskConfig(rigid_factor=2.0, map_photo=True, backfill_map=True, backfill_extent=True, rest=True,
                               map_veto=True)
-    got = remask_with_map(list(range(n)), lambda t: seq.rgb[t], seq.c2w, list(range(0, n, 4)), pool, cam, rounds)
+    fits = FundamentalMemo()
+    got = remask_with_map(list(range(n)), lambda t: seq.rgb[t], seq.c2w, list(range(0, n, 4)), pool, cam, rounds,
+                          fits=fits)
     assert sorted(got) == list(range(n))
+    # a second round fits F to the same flows: from the memo, with the same masks
+    misses = fits.misses
+    again = remask_with_map(list(range(n)), lambda t: seq.rgb[t], seq.c2w, list(range(0, n, 4)), pool, cam, rounds,
+                            fits=fits)
+    assert fits.misses == misses and fits.hits >= misses > 0
+    assert all(np.array_equal(again[t], got[t]) for t in range(n))
     later = range(6, n)  # the first frames have no window / long-term reference yet
     iou = np.mean([_iou(got[t], seq.masks[t]) for t in later])
     false_pos = np.mean([(got[t] & ~seq.masks[t]).mean() for t in later])

@@ -228,6 +228,35 @@ def test_ransac_fundamental_on_flow_is_deterministic():
     assert np.sqrt(np.median(d)) < 0.05
 
 
+def test_fundamental_memo_returns_the_fit_and_its_failures():
+    """The memo of the mask rounds' F fits: a hit returns exactly what fit_fundamental gives for
+    those inputs (a copy), other inputs are fitted anew, a failure is raised again, and the oldest
+    entry goes beyond max_entries."""
+    K = epipolar.intrinsics(300.0, 320, 240)
+    X = scene_points(300, seed=5)
+    p0, _ = project(K, np.eye(4), X)
+    p1, _ = project(K, rigid(rot([0.1, 1, 0.05], 5.0), [0.4, 0.05, 0.1]), X)
+    q1, _ = project(K, rigid(rot([1, 0.2, 0], 4.0), [0.1, 0.4, 0.3]), X)
+    memo = epipolar.FundamentalMemo(max_entries=2)
+    F_ref, in_ref = epipolar.fit_fundamental(p0, p1)
+    for _ in range(2):
+        F, inl = memo.fit(p0, p1)
+        np.testing.assert_array_equal(F, F_ref)
+        np.testing.assert_array_equal(inl, in_ref)
+        F[:] = 0.0  # the caller's copy: the memo's entry stays
+    assert (memo.hits, memo.misses) == (1, 1)
+    G, _ = memo.fit(p0, q1)  # other inputs: another fit
+    np.testing.assert_array_equal(G, epipolar.fit_fundamental(p0, q1)[0])
+    assert memo.misses == 2 and abs(np.sum(G * F_ref)) < 0.99
+    for _ in range(2):
+        with pytest.raises(InputError, match="correspondences"):
+            memo.fit(p0[:5], p1[:5])
+    assert (memo.hits, memo.misses) == (2, 3)
+    memo.fit(p0, p1)  # evicted by the failure's entry (2 entries at most): fitted again
+    assert memo.misses == 4
+    np.testing.assert_array_equal(memo.fit(p0, p1)[0], F_ref)
+
+
 # --- warping ---------------------------------------------------------------------------------
 
 

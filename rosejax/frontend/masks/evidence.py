@@ -250,12 +250,13 @@ def textured(rgb: np.ndarray) -> np.ndarray:
 
 
 def reference_flows(cfg: MaskConfig, dis, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]],
-                    chain: list[flowmod.FlowResult | None] | None):
+                    chain: list[flowmod.FlowResult | None] | None, fits: epipolar.FundamentalMemo | None = None):
     """Flows I_t -> each reference (rgb, w2c) and F per flow -> (flows, Fs, valid): ``valid[r]``,
     the flow's consistent pixels, or none where no F could be fitted (no camera motion or no
     consistent flow: no evidence from it). ``chain[r]`` (masks.flow_chain): the previous frame's
     flow to reference r, which the flow I_t -> I_{t-1} (the reference before r, computed
-    directly) is chained with; None: computed directly with the DIS engine ``dis``."""
+    directly) is chained with; None: computed directly with the DIS engine ``dis``. ``fits``: a
+    memo of the F fits (the mask rounds fit the same flows again), or None."""
     flows, valid, Fs = [], [], []
     step = None
     for r, (im, _) in enumerate(refs):
@@ -267,7 +268,7 @@ def reference_flows(cfg: MaskConfig, dis, rgb: np.ndarray, refs: list[tuple[np.n
                 step = fl
         try:
             res = epipolar.estimate_fundamental(fl.flow, fl.confidence, min_confidence=F_MIN_CONFIDENCE,
-                                                max_points=F_MAX_POINTS, method=F_METHODS[cfg.f_method])
+                                                max_points=F_MAX_POINTS, method=F_METHODS[cfg.f_method], memo=fits)
             F, good = res.F, True
         except (InputError, cv2.error):  # no camera motion or no consistent flow: no evidence from it
             F, good = np.eye(3), False
@@ -319,15 +320,16 @@ def rigid_evidence(cfg: MaskConfig, geom: MaskGeometry, rgb: np.ndarray, refs: l
 def reference_evidence(cfg: MaskConfig, geom: MaskGeometry, dis, rgb: np.ndarray,
                        refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None, w2c_t: np.ndarray,
                        ref_masks: list, has_global: bool, agree: np.ndarray | None = None,
-                       chain: list[flowmod.FlowResult | None] | None = None):
+                       chain: list[flowmod.FlowResult | None] | None = None,
+                       fits: epipolar.FundamentalMemo | None = None):
     """Flows I_t -> each reference (rgb, w2c) and per-reference evidence (R, H, W) bool -> (flows,
     evidence): the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test where I_t has a
     map depth (:func:`rigid_evidence`); none where the static map's render matches I_t (``agree``,
     :func:`map_agrees`, or None) with masks.map_veto. ``ref_masks``: the references' masks (or
-    None); ``has_global``: refs[0] is I*; ``chain``: see :func:`reference_flows`."""
+    None); ``has_global``: refs[0] is I*; ``chain``, ``fits``: see :func:`reference_flows`."""
     if not refs:
         return [], np.zeros((0, geom.h, geom.w), bool)
-    flows, Fs, valid = reference_flows(cfg, dis, rgb, refs, chain)
+    flows, Fs, valid = reference_flows(cfg, dis, rgb, refs, chain, fits)
     ev = np.array(sampson_evidence(jnp.asarray(np.stack(Fs), jnp.float32),
                                      jnp.asarray(np.stack([f.flow for f in flows])), jnp.asarray(np.stack(valid)),
                                      jnp.float32(cfg.e_th_px * geom.px)))

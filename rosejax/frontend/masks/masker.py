@@ -25,6 +25,7 @@ from rosejax.frontend.masks.objects import segment_evidence, whole_objects, with
 from rosejax.frontend.masks.references import KeyframeView, WindowFrame, choose_references, keyframe_view
 from rosejax.frontend.masks.store import MaskStore
 from rosejax.frontend.masks.tracks import TrackState, carry_track, smoothed_lab, update_track
+from rosejax.geometry.epipolar import FundamentalMemo
 
 
 @dataclasses.dataclass
@@ -91,11 +92,13 @@ class MotionMasker:
         self.state.keyframes.append(keyframe_view(self.geom, frame, rgb, depth, w2c))
 
     def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
-                 map_rgb: np.ndarray | None = None, person: np.ndarray | None = None) -> MaskResult:
+                 map_rgb: np.ndarray | None = None, person: np.ndarray | None = None,
+                 fits: FundamentalMemo | None = None) -> MaskResult:
         """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (h, w) of the static map
         at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0; person
         (H, W) float32 the person probability of the segmenter, or None). A map view of another
-        size than the frame's is resized to it (:func:`resized_map`)."""
+        size than the frame's is resized to it (:func:`resized_map`). ``fits``: the run's memo of
+        F fits, which its mask rounds share (they fit the same frame pairs' flows again), or None."""
         cfg, geom, st = self.cfg, self.geom, self.state
         t0 = time.perf_counter()
         depth, map_rgb = resized_map(geom, depth, map_rgb)
@@ -108,7 +111,7 @@ class MotionMasker:
         agree = map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th) if map_rgb is not None and depth is not None else None
         refs = choose_references(cfg, geom, st.keyframes, st.recent, st.masks, st.track.frame, st.prev_flows, t, w2c_t)
         flows, ev = reference_evidence(cfg, geom, self.dis, rgb, refs.views, depth, w2c_t, refs.masks,
-                                       refs.has_global, agree, refs.chain)
+                                       refs.has_global, agree, refs.chain, fits)
         if cfg.flow_chain:
             st.prev_flows = refs.window_flows(flows)
         tex, raw, m_global = frame_evidence(cfg, geom, rgb, ev, refs.has_global)
