@@ -10,7 +10,10 @@ import numpy as np
 
 from rosejax.core.state import GaussianPool
 from rosejax.core.types import Camera
+from rosejax.frontend import flow as flowmod
 from rosejax.frontend.masks import MaskConfig, MotionMasker
+from rosejax.frontend.masks.evidence import window_flows
+from rosejax.frontend.masks.references import local_window
 from rosejax.backend.views import map_views, mask_camera
 from rosejax.geometry.epipolar import FundamentalMemo
 
@@ -65,20 +68,33 @@ def remask_with_map(frames, rgb_of, c2w: np.ndarray, keyframes, pool: GaussianPo
     against the map as it was at tracking time, with mover remnants and unfitted background.
     ``rgb_of(t)``: frame t at the working size (None: unreadable, skipped); ``person(rgb)``: the
     person segmenter or None; ``fits``: the run's memo of F fits (the same frame pairs' flows as
-    the online pass and the other rounds), or None. The renders, frames and person probabilities
-    are made one or two frames ahead in a worker thread (:func:`ahead`). -> {frame: mask}."""
+    the online pass and the other rounds), or None. The renders, frames, person probabilities
+    and window flows are made one or two frames ahead in a worker thread (:func:`ahead`).
+    -> {frame: mask}."""
     masker = MotionMasker(np.asarray(camera.K, np.float64), (camera.width, camera.height), mcfg)
     kf = set(int(k) for k in keyframes)
 
     def inputs():
+        # the worker follows the masker's window (MotionMasker.__call__: each masked frame joins
+        # it, its window flows are what the next frame chains with) to make each frame's window
+        # flows ahead; the masker checks that they were made for its own inputs
+        dis, recent, prev, prev_flows = flowmod.make_dis(mcfg.flow_preset), [], None, {}
         for t, w2c, d, c in map_views(frames, c2w, pool, mask_camera(camera, mcfg)):
             rgb = rgb_of(t)
-            yield t, w2c, d, c, rgb, person(rgb) if person is not None and rgb is not None else None
+            if rgb is None:
+                yield t, w2c, d, c, None, None, None
+                continue
+            window, chain = local_window(mcfg, recent, prev, prev_flows)
+            wf = window_flows(mcfg, dis, t, rgb, window, chain, fits) if mcfg.enabled else None
+            if wf is not None:
+                recent = (recent + [(t, rgb, w2c)])[-max(mcfg.window, 1):]
+                prev, prev_flows = t, {f: fl for (f, _, _), fl in zip(reversed(window), wf.flows)}
+            yield t, w2c, d, c, rgb, person(rgb) if person is not None else None, wf
 
-    for t, w2c, d, c, rgb, prob in ahead(inputs()):
+    for t, w2c, d, c, rgb, prob, wf in ahead(inputs()):
         if rgb is None:
             continue
-        masker(t, rgb, w2c, d, c, prob, fits=fits)
+        masker(t, rgb, w2c, d, c, prob, fits=fits, ahead=wf)
         if t in kf:
             masker.add_keyframe(t, rgb, d, w2c)
     return dict(masker.masks)

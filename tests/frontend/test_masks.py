@@ -280,6 +280,41 @@ def _iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
 
+def test_window_flows_made_ahead_give_the_same_masks():
+    """The window flows made ahead (``window_flows`` of the window ``local_window`` gives for the
+    next call, as the mask rounds' worker thread makes them) give the masks the masker computes
+    itself, with the long-term keyframe and the chained window; made for another frame, or before
+    another call changed the window, they are not used."""
+    from rosejax.frontend.masks.evidence import window_flows
+    from rosejax.frontend.masks.references import local_window
+
+    K, frames, poses, depths, gts = _scene(12, mover_start=4, speed_px=2.0)
+    cfg = masks.MaskConfig(flow_preset="medium", max_age=12, min_overlap=0.3)
+    plain, made = masks.MotionMasker(K, (W, H), cfg), masks.MotionMasker(K, (W, H), cfg)
+    dis, used, lts = flowmod.make_dis("medium"), [], []
+
+    def ahead_of(m, t, im):
+        st = m.state
+        return window_flows(cfg, dis, t, im, *local_window(cfg, st.recent, st.track.frame, st.prev_flows))
+
+    for t, (im, T, d) in enumerate(zip(frames, poses, depths)):
+        a = plain(t, im, T, d)
+        b = made(t, im, T, d, ahead=ahead_of(made, t, im))
+        used.append(b.stats["ahead"])
+        lts.append(b.long_term)
+        np.testing.assert_array_equal(a.mask, b.mask)
+        assert a.long_term == b.long_term
+        if t % 4 == 0:
+            plain.add_keyframe(t, im, d, T)
+            made.add_keyframe(t, im, d, T)
+    assert all(used[1:]) and max(lts) >= 0  # the long-term keyframe was among the references
+    stale = ahead_of(made, 12, frames[11])
+    made(12, frames[11], poses[11], depths[11])  # another call changes the window
+    assert not made(13, frames[10], poses[10], depths[10], ahead=stale).stats["ahead"]
+    other = ahead_of(made, 14, frames[3])  # made for another frame
+    assert not made(15, frames[3], poses[3], depths[3], ahead=other).stats["ahead"]
+
+
 def test_flow_chain_computes_one_window_flow_and_chains_the_rest(monkeypatch):
     """masks.flow_chain: once the window is full, the masker computes the flow to I_{t-1} and
     chains it with I_{t-1}'s own flows to the older window frames; on the textured wall (no
@@ -638,6 +673,13 @@ def test_remask_with_a_static_map_finds_the_walker():
                             fits=fits)
     assert fits.misses == misses and fits.hits >= misses > 0
     assert all(np.array_equal(again[t], got[t]) for t in range(n))
+    # without the window flows that the worker thread makes ahead: the masker's own, the same masks
+    import rosejax.backend.rounds as rounds_mod
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rounds_mod, "window_flows", lambda *a, **k: None)
+        own = remask_with_map(list(range(n)), lambda t: seq.rgb[t], seq.c2w, list(range(0, n, 4)), pool, cam, rounds)
+    assert all(np.array_equal(own[t], got[t]) for t in range(n))
     later = range(6, n)  # the first frames have no window / long-term reference yet
     iou = np.mean([_iou(got[t], seq.masks[t]) for t in later])
     false_pos = np.mean([(got[t] & ~seq.masks[t]).mean() for t in later])

@@ -16,6 +16,7 @@ tests/frontend/test_masks.py); the host parts (OpenCV flow, RANSAC) are :func:`r
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
@@ -250,16 +251,19 @@ def textured(rgb: np.ndarray) -> np.ndarray:
 
 
 def reference_flows(cfg: MaskConfig, dis, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]],
-                    chain: list[flowmod.FlowResult | None] | None, fits: epipolar.FundamentalMemo | None = None):
+                    chain: list[flowmod.FlowResult | None] | None, fits: epipolar.FundamentalMemo | None = None,
+                    known: "WindowFlows | None" = None):
     """Flows I_t -> each reference (rgb, w2c) and F per flow -> (flows, Fs, valid): ``valid[r]``,
     the flow's consistent pixels, or none where no F could be fitted (no camera motion or no
     consistent flow: no evidence from it). ``chain[r]`` (masks.flow_chain): the previous frame's
     flow to reference r, which the flow I_t -> I_{t-1} (the reference before r, computed
     directly) is chained with; None: computed directly with the DIS engine ``dis``. ``fits``: a
-    memo of the F fits (the mask rounds fit the same flows again), or None."""
+    memo of the F fits (the mask rounds fit the same flows again), or None. ``known``: the last
+    references' (the local window's) flows and fits made ahead (:func:`window_flows`), or None."""
+    n_known = 0 if known is None else len(known.flows)
     flows, valid, Fs = [], [], []
     step = None
-    for r, (im, _) in enumerate(refs):
+    for r, (im, _) in enumerate(refs[:len(refs) - n_known]):
         if chain is not None and chain[r] is not None and step is not None:
             fl = flowmod.chain_flows(step, chain[r])
         else:
@@ -275,7 +279,43 @@ def reference_flows(cfg: MaskConfig, dis, rgb: np.ndarray, refs: list[tuple[np.n
         flows.append(fl)
         Fs.append(F)
         valid.append(fl.valid & good)
+    if known is not None:
+        flows, Fs, valid = flows + list(known.flows), Fs + list(known.Fs), valid + list(known.valid)
     return flows, Fs, valid
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowFlows:
+    """Frame t's flows to its local window and their F fits (:func:`reference_flows` over the
+    window alone), made ahead of the masker's call: they read only images and the previous
+    frame's flows, so a worker thread can make them while the caller does other work (the map
+    render, tracking, the frame before). The long-term keyframe's flow waits for the pose."""
+
+    frame: int
+    rgb: np.ndarray  # (H, W, 3) uint8: the image of frame t they were made from
+    window: tuple  # the WindowFrames they were made for (oldest first)
+    chain: tuple | None  # the previous frame's flows they chained with (local_window's)
+    flows: tuple
+    Fs: tuple
+    valid: tuple
+
+    def made_for(self, t: int, rgb: np.ndarray, window, chain) -> bool:
+        """Made from exactly these inputs: the same frame ids and the same image and flow
+        objects (a masker call in between replaces its window and flows)."""
+        same = lambda a, b: len(a) == len(b) and all(x is y for x, y in zip(a, b))  # noqa: E731
+        return (self.frame == t and self.rgb is rgb and [f for f, _, _ in self.window] == [f for f, _, _ in window]
+                and same([im for _, im, _ in self.window], [im for _, im, _ in window])
+                and (self.chain is None) == (chain is None) and (chain is None or same(self.chain, chain)))
+
+
+def window_flows(cfg: MaskConfig, dis, t: int, rgb: np.ndarray, window, chain,
+                 fits: epipolar.FundamentalMemo | None = None) -> WindowFlows:
+    """Frame t's flows to its local ``window`` (oldest first) chained with ``chain``
+    (:func:`~rosejax.frontend.masks.references.local_window`), with their F fits: what
+    :func:`reference_flows` computes for those references. ``dis``: a DIS engine of this thread."""
+    flows, Fs, valid = reference_flows(cfg, dis, rgb, [(im, T) for _, im, T in reversed(window)], chain, fits)
+    return WindowFlows(t, rgb, tuple(window), None if chain is None else tuple(chain), tuple(flows), tuple(Fs),
+                       tuple(valid))
 
 
 def rigid_evidence(cfg: MaskConfig, geom: MaskGeometry, rgb: np.ndarray, refs: list[tuple[np.ndarray, np.ndarray]],
@@ -321,15 +361,15 @@ def reference_evidence(cfg: MaskConfig, geom: MaskGeometry, dis, rgb: np.ndarray
                        refs: list[tuple[np.ndarray, np.ndarray]], depth: np.ndarray | None, w2c_t: np.ndarray,
                        ref_masks: list, has_global: bool, agree: np.ndarray | None = None,
                        chain: list[flowmod.FlowResult | None] | None = None,
-                       fits: epipolar.FundamentalMemo | None = None):
+                       fits: epipolar.FundamentalMemo | None = None, known: WindowFlows | None = None):
     """Flows I_t -> each reference (rgb, w2c) and per-reference evidence (R, H, W) bool -> (flows,
     evidence): the Sampson test (Eq. 6), or'ed with the rigid-flow + colour test where I_t has a
     map depth (:func:`rigid_evidence`); none where the static map's render matches I_t (``agree``,
     :func:`map_agrees`, or None) with masks.map_veto. ``ref_masks``: the references' masks (or
-    None); ``has_global``: refs[0] is I*; ``chain``, ``fits``: see :func:`reference_flows`."""
+    None); ``has_global``: refs[0] is I*; ``chain``, ``fits``, ``known``: see :func:`reference_flows`."""
     if not refs:
         return [], np.zeros((0, geom.h, geom.w), bool)
-    flows, Fs, valid = reference_flows(cfg, dis, rgb, refs, chain, fits)
+    flows, Fs, valid = reference_flows(cfg, dis, rgb, refs, chain, fits, known)
     ev = np.array(sampson_evidence(jnp.asarray(np.stack(Fs), jnp.float32),
                                      jnp.asarray(np.stack([f.flow for f in flows])), jnp.asarray(np.stack(valid)),
                                      jnp.float32(cfg.e_th_px * geom.px)))

@@ -19,7 +19,7 @@ import numpy as np
 from rosejax.frontend import flow as flowmod
 from rosejax.frontend.masks.backfill import BackfillHistory, backfill_movers, record_frame
 from rosejax.frontend.masks.config import MaskConfig, MaskGeometry, validate_mask_config
-from rosejax.frontend.masks.evidence import frame_evidence, map_agrees, reference_evidence
+from rosejax.frontend.masks.evidence import WindowFlows, frame_evidence, map_agrees, reference_evidence
 from rosejax.frontend.masks.maskops import dilate_disc
 from rosejax.frontend.masks.objects import segment_evidence, whole_objects, with_people
 from rosejax.frontend.masks.references import KeyframeView, WindowFrame, choose_references, keyframe_view
@@ -93,12 +93,14 @@ class MotionMasker:
 
     def __call__(self, t: int, rgb: np.ndarray, w2c_t: np.ndarray, depth: np.ndarray | None = None,
                  map_rgb: np.ndarray | None = None, person: np.ndarray | None = None,
-                 fits: FundamentalMemo | None = None) -> MaskResult:
+                 fits: FundamentalMemo | None = None, ahead: WindowFlows | None = None) -> MaskResult:
         """The mask of frame t (rgb (H, W, 3) uint8, pose w2c_t; depth (h, w) of the static map
         at t, 0 = unknown, or None; map_rgb (h, w, 3) uint8 its colour, where depth > 0; person
         (H, W) float32 the person probability of the segmenter, or None). A map view of another
         size than the frame's is resized to it (:func:`resized_map`). ``fits``: the run's memo of
-        F fits, which its mask rounds share (they fit the same frame pairs' flows again), or None."""
+        F fits, which its mask rounds share (they fit the same frame pairs' flows again), or None.
+        ``ahead``: this frame's window flows made ahead (``evidence.window_flows``, e.g. by the
+        mask rounds' worker thread), used when made for exactly this call's inputs, else ignored."""
         cfg, geom, st = self.cfg, self.geom, self.state
         t0 = time.perf_counter()
         depth, map_rgb = resized_map(geom, depth, map_rgb)
@@ -110,8 +112,10 @@ class MotionMasker:
         # (map_photo), the backfill's stop (backfill_map) and the permanent-track check
         agree = map_agrees(rgb, map_rgb, depth > 0, cfg.photo_th) if map_rgb is not None and depth is not None else None
         refs = choose_references(cfg, geom, st.keyframes, st.recent, st.masks, st.track.frame, st.prev_flows, t, w2c_t)
+        local_chain = None if refs.chain is None else refs.chain[len(refs.chain) - len(refs.window):]
+        known = ahead if ahead is not None and ahead.made_for(t, rgb, refs.window, local_chain) else None
         flows, ev = reference_evidence(cfg, geom, self.dis, rgb, refs.views, depth, w2c_t, refs.masks,
-                                       refs.has_global, agree, refs.chain, fits)
+                                       refs.has_global, agree, refs.chain, fits, known)
         if cfg.flow_chain:
             st.prev_flows = refs.window_flows(flows)
         tex, raw, m_global = frame_evidence(cfg, geom, rgb, ev, refs.has_global)
@@ -139,6 +143,6 @@ class MotionMasker:
         st.masks[t] = mask
         stats = {"dynamic": float(mask.mean()), "global": float(m_global.mean()), "evidence": float(raw.mean()),
                  "track": float((carried.strength >= 0.5).mean()), "refs": len(refs.views),
-                 "long_term": refs.long_term, "segments": n_seg, "people": people, "backfilled": len(changed),
-                 "ms": 1000 * (time.perf_counter() - t0)}
+                 "long_term": refs.long_term, "ahead": known is not None, "segments": n_seg, "people": people,
+                 "backfilled": len(changed), "ms": 1000 * (time.perf_counter() - t0)}
         return MaskResult(mask, refs.long_term, stats, changed)

@@ -130,11 +130,21 @@ def choose_references(cfg: MaskConfig, geom: MaskGeometry, keyframes: list[Keyfr
             lt, has_global = cands[k].frame, True
             views.append((cands[k].rgb, cands[k].w2c))
             ref_masks.append(masks.get(lt))
-    window = recent[-cfg.window:] if cfg.window > 0 else []
+    window, local_chain = local_window(cfg, recent, prev_frame, prev_flows)
     for f, im, T in reversed(window):
         views.append((im, T))
         ref_masks.append(masks.get(f))
-    chain = None
-    if cfg.flow_chain and window and prev_frame == window[-1][0]:
-        chain = [None] * (len(views) - len(window)) + [None] + [prev_flows.get(f) for f, _, _ in reversed(window[:-1])]
+    chain = None if local_chain is None else [None] * (len(views) - len(window)) + local_chain
     return References(views, ref_masks, has_global, lt, window, chain)
+
+
+def local_window(cfg: MaskConfig, recent: list[WindowFrame], prev_frame: int | None,
+                 prev_flows: dict[int, flowmod.FlowResult]):
+    """The local window of the next frame: the last ``window`` of the ``recent`` frames (oldest
+    first) and, with masks.flow_chain when the previous call was on I_{t-1}, per window frame
+    newest first, the previous frame's flow to chain with (None: computed directly); else None.
+    -> (window, chain)."""
+    window = recent[-cfg.window:] if cfg.window > 0 else []
+    if not (cfg.flow_chain and window and prev_frame == window[-1][0]):
+        return window, None
+    return window, [None] + [prev_flows.get(f) for f, _, _ in reversed(window[:-1])]
