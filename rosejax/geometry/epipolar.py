@@ -28,6 +28,7 @@ global mask of Eq. 6. ``sqrt(d)`` is the distance in pixels, for thresholds stat
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -150,11 +151,13 @@ class FundamentalMemo:
     settings), failures included: a pure cache, so a hit returns what the fit would. The mask
     rounds fit F again to the flows of the same frame pairs (the images do not change between
     rounds): about 13 ms a frame per pass. Bounded: the oldest entries go first beyond
-    ``max_entries`` (about 200 bytes each)."""
+    ``max_entries`` (about 200 bytes each). Thread-safe (the rounds' worker thread fits too); a
+    fit runs outside the lock."""
 
     def __init__(self, max_entries: int = 1 << 16):
         self.max_entries = int(max_entries)
         self._fits: dict[bytes, tuple[np.ndarray, np.ndarray] | str] = {}
+        self._lock = threading.Lock()
         self.hits = self.misses = 0
 
     def fit(self, pts0: np.ndarray, pts1: np.ndarray, *, method: int = DEFAULT_METHOD,
@@ -164,18 +167,19 @@ class FundamentalMemo:
         p0, p1 = np.ascontiguousarray(pts0, np.float64), np.ascontiguousarray(pts1, np.float64)
         key = hashlib.blake2b(p0.tobytes() + p1.tobytes() + repr((p0.shape, method, float(threshold), seed)).encode(),
                               digest_size=20).digest()
-        got = self._fits.get(key)
+        with self._lock:
+            got = self._fits.get(key)
+            self.hits += got is not None
         if got is None:
-            self.misses += 1
             try:
                 got = fit_fundamental(p0, p1, method=method, threshold=threshold, seed=seed)
             except InputError as err:
                 got = str(err)
-            self._fits[key] = got
-            if len(self._fits) > self.max_entries:
-                self._fits.pop(next(iter(self._fits)))
-        else:
-            self.hits += 1
+            with self._lock:
+                self.misses += 1
+                self._fits[key] = got
+                while len(self._fits) > self.max_entries:
+                    self._fits.pop(next(iter(self._fits)))
         if isinstance(got, str):
             raise InputError(got)
         return got[0].copy(), got[1].copy()
