@@ -724,6 +724,27 @@ def test_a_moving_person_is_masked_whole_and_the_band_beside_them_is_not_motion(
     assert share == pytest.approx(person.mean())
 
 
+def test_a_mover_larger_than_the_person_segment_beside_it_is_kept():
+    """The segmenter fires on a few hundred pixels of a mover that is no person (a textured
+    walker), or of a second person beside the first: the mask component around that segment,
+    larger than it, is the mover, not the background the segment's person uncovers."""
+    from rosejax.frontend.masks.objects import with_people
+
+    cfg, geom, _, _, _, _ = _people_scene()
+    prob = np.zeros((240, 320), np.float32)
+    prob[60:80, 100:120] = 0.9  # a 400-pixel "person" segment
+    evidence = np.zeros((240, 320), bool)
+    evidence[60:80, 100:120] = True
+    mover = np.zeros_like(evidence)
+    mover[30:210, 90:150] = True  # the whole mover, 10800 pixels, around the segment
+    fringe = np.zeros_like(evidence)
+    fringe[60:75, 126:131] = True  # a sliver beside the segment, smaller than it
+    out, _ = with_people(cfg, geom, mover, prob, evidence)
+    assert out[mover].all()
+    out, _ = with_people(cfg, geom, (prob >= 0.5) | fringe, prob, evidence)
+    assert not out[fringe].any() and out[prob >= 0.5].all()
+
+
 def test_a_person_shaped_static_object_is_not_masked_whole():
     """The segmenter outlines a teddy bear too: false evidence on 30 % of it, and a mask holding
     only that, must not mask all of it; the band rule may only remove mask pixels."""

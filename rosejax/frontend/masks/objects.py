@@ -286,7 +286,8 @@ def person_segments(geom: MaskGeometry, prob: np.ndarray, evidence: np.ndarray, 
 def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.ndarray | None,
                 evidence: np.ndarray) -> tuple[np.ndarray, float]:
     """M_seg's people (masks.person_segments): every mask component outside a moving person's
-    edge zone that reaches into the band of seg_band_px around them is dropped: the background a
+    edge zone that reaches into the band of seg_band_px around them, and is no larger than the
+    moving people whose band it reaches (:func:`fringe_components`), is dropped: the background a
     walker uncovers or passes in front of is what the flow tests flag (and the track carries)
     there, not a mover; a moving person that the mask already holds by PERSON_FILL is masked
     whole. -> (mask, fraction of the image that the filled people cover)."""
@@ -298,7 +299,27 @@ def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.
     band = dilate_disc(movers, int(round(cfg.seg_band_px * geom.px))) & ~edge
     rest = mask & ~edge
     n, lab = cv2.connectedComponents(rest.astype(np.uint8), connectivity=8)
-    near = np.zeros(n, bool)
-    near[np.unique(lab[band & rest])] = True
-    near[0] = False
-    return (rest & ~near[lab]) | (mask & edge) | fill, float(fill.mean())
+    fringe = fringe_components(lab, n, band & rest, movers)
+    return (rest & ~fringe[lab]) | (mask & edge) | fill, float(fill.mean())
+
+
+def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.ndarray) -> np.ndarray:
+    """(n,) bool: which of the n labelled mask components (``lab``, 0 = none) are a moving
+    person's fringe: they reach into a person's band (``touch``: their pixels there) and are no
+    larger than the person segments (``movers``) nearest to those pixels, together. A component
+    larger than the people beside it is not what they uncover: it is another mover, or one that
+    the segmenter sees only a part of (it fires on a few hundred pixels of a textured walker, or
+    of a second person beside the first), and dropping it would drop the mover."""
+    fringe = np.zeros(n, bool)
+    if not touch.any():
+        return fringe
+    # each pixel's nearest person segment (distanceTransform labels the zero pixels' components)
+    _, nearest = cv2.distanceTransformWithLabels((~movers).astype(np.uint8), cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    person_area = np.bincount(nearest[movers], minlength=int(nearest.max()) + 1)
+    area = np.bincount(lab.ravel(), minlength=n)
+    pairs = np.unique(np.stack([lab[touch], nearest[touch]], 1), axis=0)  # (component, person) pairs
+    beside = np.bincount(pairs[:, 0], weights=person_area[pairs[:, 1]], minlength=n)
+    fringe[:] = (beside > 0) & (area <= beside)
+    fringe[0] = False
+    return fringe
