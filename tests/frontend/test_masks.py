@@ -727,22 +727,28 @@ def test_a_moving_person_is_masked_whole_and_the_band_beside_them_is_not_motion(
 def test_a_mover_larger_than_the_person_segment_beside_it_is_kept():
     """The segmenter fires on a few hundred pixels of a mover that is no person (a textured
     walker), or of a second person beside the first: the mask component around that segment,
-    larger than it, is the mover, not the background the segment's person uncovers."""
+    larger than it and mostly covered by the frame's own evidence, is the mover, not the
+    background the segment's person uncovers. A larger component that the evidence does not hold
+    (the track and the graph cut made it) and a sliver smaller than the person are dropped."""
     from rosejax.frontend.masks.objects import with_people
 
     cfg, geom, _, _, _, _ = _people_scene()
     prob = np.zeros((240, 320), np.float32)
     prob[60:80, 100:120] = 0.9  # a 400-pixel "person" segment
-    evidence = np.zeros((240, 320), bool)
-    evidence[60:80, 100:120] = True
-    mover = np.zeros_like(evidence)
+    person = prob >= 0.5
+    mover = np.zeros((240, 320), bool)
     mover[30:210, 90:150] = True  # the whole mover, 10800 pixels, around the segment
-    fringe = np.zeros_like(evidence)
-    fringe[60:75, 126:131] = True  # a sliver beside the segment, smaller than it
+    evidence = person.copy()
+    evidence[30:160, 90:150] = True  # the frame's evidence on 72 % of it
     out, _ = with_people(cfg, geom, mover, prob, evidence)
     assert out[mover].all()
-    out, _ = with_people(cfg, geom, (prob >= 0.5) | fringe, prob, evidence)
-    assert not out[fringe].any() and out[prob >= 0.5].all()
+    carried = person | mover  # the same region, but the evidence only on the segment
+    out, _ = with_people(cfg, geom, carried, prob, person)
+    assert out[person].all() and not out[150:210, 90:150].any()
+    sliver = np.zeros_like(mover)
+    sliver[60:75, 126:131] = True  # beside the segment, smaller than it, all evidence
+    out, _ = with_people(cfg, geom, person | sliver, prob, person | sliver)
+    assert not out[sliver].any() and out[person].all()
 
 
 def test_a_person_shaped_static_object_is_not_masked_whole():

@@ -263,6 +263,11 @@ PERSON_FILL: float = 0.5
 #: close to a moving person segment (pixels at 320 wide) is the person's. Fixed: the model's
 #: resolution, not the scene's
 PERSON_EDGE_PX: float = 4.0
+#: a mask component beside a moving person, and larger than them, is a mover in its own right
+#: when the frame's own motion evidence covers this fraction of it (fringe_components). Fixed: a
+#: majority, as PERSON_FILL; measured 0.00-0.33 on m3dgr's uncovered foam-tile wall, 0.59-0.90 on
+#: teddy_walker_dev's walker beside a 200-1800 pixel segment on it
+MOVER_EVIDENCE: float = 0.5
 
 
 def person_segments(geom: MaskGeometry, prob: np.ndarray, evidence: np.ndarray, mask: np.ndarray,
@@ -286,10 +291,9 @@ def person_segments(geom: MaskGeometry, prob: np.ndarray, evidence: np.ndarray, 
 def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.ndarray | None,
                 evidence: np.ndarray) -> tuple[np.ndarray, float]:
     """M_seg's people (masks.person_segments): every mask component outside a moving person's
-    edge zone that reaches into the band of seg_band_px around them, and is no larger than the
-    moving people whose band it reaches (:func:`fringe_components`), is dropped: the background a
-    walker uncovers or passes in front of is what the flow tests flag (and the track carries)
-    there, not a mover; a moving person that the mask already holds by PERSON_FILL is masked
+    edge zone that reaches into the band of seg_band_px around them is dropped, unless it is a
+    mover in its own right (:func:`fringe_components`): the background a walker uncovers or
+    passes in front of is what the flow tests flag (and the track carries) there, not a mover; a moving person that the mask already holds by PERSON_FILL is masked
     whole. -> (mask, fraction of the image that the filled people cover)."""
     if prob is None or not cfg.person_segments:
         return mask, 0.0
@@ -299,17 +303,20 @@ def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.
     band = dilate_disc(movers, int(round(cfg.seg_band_px * geom.px))) & ~edge
     rest = mask & ~edge
     n, lab = cv2.connectedComponents(rest.astype(np.uint8), connectivity=8)
-    fringe = fringe_components(lab, n, band & rest, movers)
+    fringe = fringe_components(lab, n, band & rest, movers, evidence)
     return (rest & ~fringe[lab]) | (mask & edge) | fill, float(fill.mean())
 
 
-def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.ndarray) -> np.ndarray:
+def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.ndarray,
+                      evidence: np.ndarray) -> np.ndarray:
     """(n,) bool: which of the n labelled mask components (``lab``, 0 = none) are a moving
-    person's fringe: they reach into a person's band (``touch``: their pixels there) and are no
-    larger than the person segments (``movers``) nearest to those pixels, together. A component
-    larger than the people beside it is not what they uncover: it is another mover, or one that
-    the segmenter sees only a part of (it fires on a few hundred pixels of a textured walker, or
-    of a second person beside the first), and dropping it would drop the mover."""
+    person's fringe: those that reach into a person's band (``touch``: their pixels there), but
+    for a mover in its own right, which is larger than the person segments (``movers``) nearest to
+    those pixels together AND carries the frame's motion ``evidence`` on MOVER_EVIDENCE of its
+    pixels. The segmenter fires on a few hundred pixels of a textured walker, or of a second
+    person beside the first: dropping the mask around them would drop the mover. The background
+    a walker uncovers is mostly what the track carries and the graph cut grows there, and a
+    fringe smaller than its person is dropped whatever its evidence (occlusion fires the tests)."""
     fringe = np.zeros(n, bool)
     if not touch.any():
         return fringe
@@ -320,6 +327,7 @@ def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.nda
     area = np.bincount(lab.ravel(), minlength=n)
     pairs = np.unique(np.stack([lab[touch], nearest[touch]], 1), axis=0)  # (component, person) pairs
     beside = np.bincount(pairs[:, 0], weights=person_area[pairs[:, 1]], minlength=n)
-    fringe[:] = (beside > 0) & (area <= beside)
+    held = np.bincount(lab[evidence], minlength=n) >= MOVER_EVIDENCE * np.maximum(area, 1)
+    fringe[:] = (beside > 0) & ~((area > beside) & held)
     fringe[0] = False
     return fringe
