@@ -325,8 +325,9 @@ def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.nda
                                                  labelType=cv2.DIST_LABEL_CCOMP)
     person_area = np.bincount(nearest[movers], minlength=int(nearest.max()) + 1)
     area = np.bincount(lab.ravel(), minlength=n)
-    pairs = np.unique(np.stack([lab[touch], nearest[touch]], 1), axis=0)  # (component, person) pairs
-    beside = np.bincount(pairs[:, 0], weights=person_area[pairs[:, 1]], minlength=n)
+    m = len(person_area)
+    pairs = np.unique(lab[touch].astype(np.int64) * m + nearest[touch])  # (component, person) pairs, encoded
+    beside = np.bincount(pairs // m, weights=person_area[pairs % m], minlength=n)
     held = np.bincount(lab[evidence], minlength=n) >= MOVER_EVIDENCE * np.maximum(area, 1)
     fringe[:] = (beside > 0) & ~((area > beside) & held)
     fringe[0] = False
