@@ -293,8 +293,9 @@ def with_people(cfg: MaskConfig, geom: MaskGeometry, mask: np.ndarray, prob: np.
     """M_seg's people (masks.person_segments): every mask component outside a moving person's
     edge zone that reaches into the band of seg_band_px around them is dropped, unless it is a
     mover in its own right (:func:`fringe_components`): the background a walker uncovers or
-    passes in front of is what the flow tests flag (and the track carries) there, not a mover; a moving person that the mask already holds by PERSON_FILL is masked
-    whole. -> (mask, fraction of the image that the filled people cover)."""
+    passes in front of is what the flow tests flag (and the track carries) there, not a mover; a
+    moving person that the mask already holds by PERSON_FILL is masked whole. -> (mask, fraction
+    of the image that the filled people cover)."""
     if prob is None or not cfg.person_segments:
         return mask, 0.0
     movers, edge, fill = person_segments(geom, prob, evidence, mask, cfg.person_fraction, geom.min_pixels)
@@ -326,7 +327,7 @@ def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.nda
     person_area = np.bincount(nearest[movers], minlength=int(nearest.max()) + 1)
     area = np.bincount(lab.ravel(), minlength=n)
     m = len(person_area)
-    pairs = np.unique(lab[touch].astype(np.int64) * m + nearest[touch])  # (component, person) pairs, encoded
+    pairs = np.unique(lab[touch].astype(np.int64) * m + nearest[touch])  # (component, person), one key
     beside = np.bincount(pairs // m, weights=person_area[pairs % m], minlength=n)
     held = np.bincount(lab[evidence], minlength=n) >= MOVER_EVIDENCE * np.maximum(area, 1)
     fringe[:] = (beside > 0) & ~((area > beside) & held)
