@@ -318,9 +318,8 @@ def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.nda
     person beside the first: dropping the mask around them would drop the mover. The background
     a walker uncovers is mostly what the track carries and the graph cut grows there, and a
     fringe smaller than its person is dropped whatever its evidence (occlusion fires the tests)."""
-    fringe = np.zeros(n, bool)
     if not touch.any():
-        return fringe
+        return np.zeros(n, bool)
     # each pixel's nearest person segment (distanceTransform labels the zero pixels' components)
     _, nearest = cv2.distanceTransformWithLabels((~movers).astype(np.uint8), cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_CCOMP)
@@ -330,6 +329,6 @@ def fringe_components(lab: np.ndarray, n: int, touch: np.ndarray, movers: np.nda
     pairs = np.unique(lab[touch].astype(np.int64) * m + nearest[touch])  # (component, person), one key
     beside = np.bincount(pairs // m, weights=person_area[pairs % m], minlength=n)
     held = np.bincount(lab[evidence], minlength=n) >= MOVER_EVIDENCE * np.maximum(area, 1)
-    fringe[:] = (beside > 0) & ~((area > beside) & held)
-    fringe[0] = False
+    fringe = (beside > 0) & ~((area > beside) & held)
+    fringe[0] = False  # label 0: no component
     return fringe
